@@ -1,0 +1,38 @@
+"""hsvjax: a differentiable JAX simulator of a flexible air-breathing hypersonic vehicle.
+
+Call ``hsvjax.enable_x64()`` (or set ``jax_enable_x64``) at program start: the library works in
+float64 and refuses to build a vehicle without it.
+"""
+
+from . import atmosphere as atmosphere
+from . import presets as presets
+from ._dynamics import Forces as Forces
+from ._dynamics import Inputs as Inputs
+from ._dynamics import State as State
+from ._dynamics import dynamics as dynamics
+from ._dynamics import forces as forces
+from ._dynamics import output as output
+from ._dynamics import outputs as outputs
+from ._dynamics import smooth_clip as smooth_clip
+from ._dynamics import state_names as state_names
+from ._trim import FlightCondition as FlightCondition
+from ._trim import TrimPoint as TrimPoint
+from ._trim import TrimResult as TrimResult
+from ._trim import trim as trim
+from ._vehicle import FIELDS as FIELDS
+from ._vehicle import Vehicle as Vehicle
+from ._vehicle import deg as deg
+from ._vehicle import describe as describe
+from ._vehicle import enable_x64 as enable_x64
+from ._vehicle import load_vehicle as load_vehicle
+from ._vehicle import rad as rad
+from ._vehicle import save_vehicle as save_vehicle
+from ._vehicle import vehicle_from_dict as vehicle_from_dict
+from ._vehicle import vehicle_to_dict as vehicle_to_dict
+
+__version__ = "0.1.0"
+from ._linearize import Linearization as Linearization
+from ._linearize import linearize as linearize
+from ._zeros import PoleZero as PoleZero
+from ._zeros import poles_zeros as poles_zeros
+from ._zeros import transmission_zeros as transmission_zeros

@@ -1,0 +1,229 @@
+"""Plant vector field: rigid-body longitudinal dynamics, flexible modes and actuators.
+
+The state is a named pytree (:class:`State`): ``x.h``, ``x.V``, ``x.alpha``, ``x.theta``, ``x.Q``,
+``x.eta``/``x.eta_dot`` (one entry per mode) and, when the plant includes them, the actuator states
+``x.Phi``/``x.Phi_dot`` (second-order fuel actuator), ``x.delta_e`` (elevator lag) and
+``x.delta_c`` (canard lag, only for an independent canard input). Which actuator states exist is
+the plant's configuration; an absent one is ``None``.
+
+Inputs (:class:`Inputs`) are the fuel equivalence ratio ``Phi`` and elevator ``delta_e`` (rad),
+plus an optional independent canard ``delta_c``. When the state carries actuator states the
+inputs are the actuator *commands*; otherwise they act on the airframe directly. The canard
+deflection seen by the airframe is ``k_ec * delta_e + delta_c`` (ganging, seed 000).
+
+Units: ft, ft/s, rad, rad/s, s.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import atmosphere
+from ._vehicle import Vehicle
+
+
+class State(eqx.Module):
+    """Named plant state. Angles in rad, h in ft, V in ft/s, Q in rad/s; eta per mode."""
+
+    h: jax.Array
+    V: jax.Array
+    alpha: jax.Array
+    theta: jax.Array
+    Q: jax.Array
+    eta: jax.Array
+    eta_dot: jax.Array
+    Phi: jax.Array | None = None
+    Phi_dot: jax.Array | None = None
+    delta_e: jax.Array | None = None
+    delta_c: jax.Array | None = None
+
+    @property
+    def gamma(self):
+        """Flight-path angle theta - alpha (rad)."""
+        return self.theta - self.alpha
+
+    def airframe(self) -> "State":
+        """The same state without actuator states."""
+        return State(self.h, self.V, self.alpha, self.theta, self.Q, self.eta, self.eta_dot)
+
+
+class Inputs(eqx.Module):
+    """Plant inputs: fuel equivalence ratio, elevator (rad), optional independent canard (rad)."""
+
+    Phi: jax.Array
+    delta_e: jax.Array
+    delta_c: jax.Array | None = None
+
+
+class Forces(eqx.Module):
+    """Forces and moments (per unit width): thrust T, lift L, drag D (lbf/ft), pitch moment M
+    (lbf ft/ft), generalized forces N (one per mode), dynamic pressure qbar (psf), and the
+    effective angle of attack alpha_eff seen by the fits (rad)."""
+
+    T: jax.Array
+    L: jax.Array
+    D: jax.Array
+    M: jax.Array
+    N: jax.Array
+    qbar: jax.Array
+    alpha_eff: jax.Array
+
+
+# Typical magnitude of each state, for solver tolerances and the scaling of linear models.
+STATE_SCALES = dict(h=1000.0, V=100.0, alpha=0.01, theta=0.01, Q=0.01, eta=0.1, eta_dot=1.0,
+                    Phi=0.1, Phi_dot=1.0, delta_e=0.01, delta_c=0.01)
+
+
+def state_names(x: State) -> tuple[str, ...]:
+    """Names of the entries of the flattened state, in ``jax.flatten_util.ravel_pytree`` order."""
+    names = []
+    for field in ("h", "V", "alpha", "theta", "Q", "eta", "eta_dot", "Phi", "Phi_dot", "delta_e",
+                  "delta_c"):
+        v = getattr(x, field)
+        if v is None:
+            continue
+        if field in ("eta", "eta_dot"):
+            names += [f"{field}{i + 1}" for i in range(jnp.shape(v)[-1])]
+        else:
+            names.append(field)
+    return tuple(names)
+
+
+def state_scale(x: State) -> State:
+    """A State of the same structure holding the typical magnitude of each entry."""
+    return State(**{k: None if getattr(x, k) is None else jnp.full(jnp.shape(getattr(x, k)), s)
+                    for k, s in STATE_SCALES.items()})
+
+
+def canard(veh: Vehicle, delta_e, delta_c):
+    """Canard deflection seen by the airframe: ganged ``k_ec * delta_e`` plus the independent input."""
+    dc = veh.k_ec * delta_e
+    return dc if delta_c is None else dc + delta_c
+
+
+def forces(veh: Vehicle, x: State, Phi, delta_e, delta_c=None) -> Forces:
+    """Forces and moments of the curve-fitted model at airframe state ``x`` and the *actual*
+    surface deflections/fuel ratio (rad; ``delta_c`` is the independent canard part)."""
+    qbar = atmosphere.dynamic_pressure(x.h, x.V, veh.rho0, veh.h0, veh.hs)
+    dc = canard(veh, delta_e, delta_c)
+    a = x.alpha + jnp.sum(veh.nu * x.eta, axis=-1)  # aeroelastic coupling (zero for parker2007)
+    de = delta_e
+    CL = veh.CL_alpha * a + veh.CL_de * de + veh.CL_dc * dc + veh.CL_0
+    CD = (veh.CD_alpha2 * a**2 + veh.CD_alpha * a + veh.CD_de2 * de**2 + veh.CD_de * de
+          + veh.CD_dc2 * dc**2 + veh.CD_0)
+    CM = veh.CM_alpha2 * a**2 + veh.CM_alpha * a + veh.CM_0 + veh.CM_de * de + veh.CM_dc * dc
+    b = veh.beta
+    T = (qbar / veh.qbar_ref) * ((b[..., 0] * Phi + b[..., 1]) * a**3 + (b[..., 2] * Phi + b[..., 3]) * a**2
+                                 + (b[..., 4] * Phi + b[..., 5]) * a + (b[..., 6] * Phi + b[..., 7]))
+    L = qbar * veh.S * CL
+    D = qbar * veh.S * CD
+    M = veh.zT * T + qbar * veh.S * veh.cbar * CM
+    ar = x.alpha  # generalized forces use the rigid alpha
+    N = (veh.N_alpha2 * ar**2 + veh.N_alpha * ar + veh.N_0 + veh.N_de * de + veh.N_dc * dc
+         + veh.N_Phi * Phi)
+    if veh.mode_forces_scale_with_qbar:
+        N = N * (qbar / veh.qbar_ref)
+    return Forces(T=T, L=L, D=D, M=M, N=N, qbar=qbar, alpha_eff=a)
+
+
+def _clip(u, lo, hi, saturation):
+    if saturation == "hard":
+        return jnp.clip(u, lo, hi)
+    if saturation == "smooth":
+        return smooth_clip(u, lo, hi)
+    if saturation == "none":
+        return u
+    raise ValueError(f"saturation must be 'hard', 'smooth' or 'none', got {saturation!r}.")
+
+
+def smooth_clip(u, lo, hi, sharpness=20.0):
+    """A C-infinity saturation: equals ``u`` to within ~1e-9 of the range width away from the
+    limits, approaches ``lo``/``hi`` smoothly (softplus corners of width ``(hi-lo)/sharpness``)."""
+    w = (hi - lo) / sharpness
+    upper = u - w * jax.nn.softplus((u - hi) / w)
+    return upper + w * jax.nn.softplus((lo - upper) / w)
+
+
+def actual_inputs(veh: Vehicle, x: State, u: Inputs) -> Inputs:
+    """The fuel ratio and deflections the airframe sees: actuator states where the plant has
+    them, else the inputs themselves."""
+    Phi = u.Phi if x.Phi is None else x.Phi
+    de = u.delta_e if x.delta_e is None else x.delta_e
+    dc = u.delta_c if x.delta_c is None else x.delta_c
+    return Inputs(Phi=Phi, delta_e=de, delta_c=dc)
+
+
+def dynamics(t, x: State, u: Inputs, veh: Vehicle, *, saturation: str = "hard") -> State:
+    """Time derivative of the plant state (control convention ``(t, x, u, params)``).
+
+    ``saturation`` applies to actuator *commands* when the plant has actuator states ("hard"
+    clipping to the vehicle's limits, "smooth" for gradient-based tuning, or "none"); an airframe
+    without actuator states takes its inputs unclipped (trim checks the limits instead).
+    """
+    del t
+    ua = actual_inputs(veh, x, u)
+    f = forces(veh, x, ua.Phi, ua.delta_e, ua.delta_c)
+    m, g, V, a = veh.m, veh.g, x.V, x.alpha
+    gamma = x.theta - x.alpha
+    h_dot = V * jnp.sin(gamma)
+    V_dot = (f.T * jnp.cos(a) - f.D) / m - g * jnp.sin(gamma)
+    alpha_dot = -(f.L + f.T * jnp.sin(a)) / (m * V) + x.Q + (g / V) * jnp.cos(gamma)
+    # Flexible modes with inertial coupling psi into pitch:
+    #   Iyy Q' = M + psi . eta'',  (I + psi psi^T / Iyy) eta'' = F - psi M / Iyy
+    F = -2.0 * veh.zeta * veh.omega * x.eta_dot - veh.omega**2 * x.eta + f.N
+    psi = veh.psi
+    mass = jnp.eye(psi.shape[-1]) + psi[:, None] * psi[None, :] / veh.Iyy
+    eta_ddot = jnp.linalg.solve(mass, F - psi * f.M / veh.Iyy)
+    Q_dot = (f.M + jnp.dot(psi, eta_ddot)) / veh.Iyy
+    out = dict(h=h_dot, V=V_dot, alpha=alpha_dot, theta=x.Q, Q=Q_dot, eta=x.eta_dot, eta_dot=eta_ddot)
+    if x.Phi is not None:
+        wc = veh.Phi_omega
+        Phi_c = _clip(u.Phi, veh.Phi_min, veh.Phi_max, saturation)
+        out["Phi"] = x.Phi_dot
+        out["Phi_dot"] = -2.0 * veh.Phi_zeta * wc * x.Phi_dot - wc**2 * x.Phi + wc**2 * Phi_c
+    if x.delta_e is not None:
+        de_c = _clip(u.delta_e, veh.de_min, veh.de_max, saturation)
+        out["delta_e"] = (de_c - x.delta_e) / veh.tau_de
+    if x.delta_c is not None:
+        if u.delta_c is None:
+            raise ValueError("The plant has a canard actuator state but the inputs have no delta_c.")
+        dc_c = _clip(u.delta_c, veh.dc_min, veh.dc_max, saturation)
+        out["delta_c"] = (dc_c - x.delta_c) / veh.tau_dc
+    return State(**out)
+
+
+def outputs(veh: Vehicle, x: State, u: Inputs, names) -> jax.Array:
+    """Selected outputs as an array. Names: V, gamma, h, alpha, theta, Q, eta<i>, eta_dot<i>,
+    Mach, qbar, and any actuator state present (Phi, delta_e, ...)."""
+    vals = []
+    for name in names:
+        vals.append(output(veh, x, u, name))
+    return jnp.stack(vals, axis=-1)
+
+
+OUTPUT_NAMES = ("V", "gamma", "h", "alpha", "theta", "Q", "Mach", "qbar", "eta<i>", "eta_dot<i>")
+
+
+def output(veh: Vehicle, x: State, u: Inputs, name: str):
+    """One named output (see :func:`outputs`)."""
+    if name == "gamma":
+        return x.gamma
+    if name == "Mach":
+        return atmosphere.mach(x.h, x.V)
+    if name == "qbar":
+        return atmosphere.dynamic_pressure(x.h, x.V, veh.rho0, veh.h0, veh.hs)
+    if name in ("h", "V", "alpha", "theta", "Q", "Phi", "Phi_dot", "delta_e", "delta_c"):
+        v = getattr(x, name)
+        if v is None:
+            raise ValueError(f"Output {name!r} needs the {name} actuator state, which this plant lacks.")
+        return v
+    for prefix in ("eta_dot", "eta"):
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            i = int(name[len(prefix):]) - 1
+            n = jnp.shape(x.eta)[-1]
+            if not 0 <= i < n:
+                raise ValueError(f"Output {name!r}: the vehicle has modes 1..{n}.")
+            return getattr(x, prefix)[..., i]
+    raise ValueError(f"Unknown output {name!r}; choose from {OUTPUT_NAMES}.")

@@ -1,0 +1,133 @@
+"""Exact Jacobian linearization at a trim point by forward-mode automatic differentiation."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from ._dynamics import STATE_SCALES, Inputs, State, dynamics, outputs, state_names
+from ._trim import TrimPoint
+from ._vehicle import Vehicle
+
+# Input names: the airframe inputs act directly; a "_c" suffix routes the channel through its
+# actuator (second-order for Phi, first-order lag for the surfaces), adding the actuator states.
+INPUT_NAMES = ("Phi", "delta_e", "delta_c", "Phi_c", "delta_e_c", "delta_c_c")
+_INPUT_SCALES = dict(Phi=0.1, delta_e=0.01, delta_c=0.01)
+_OUTPUT_SCALES = dict(V=100.0, gamma=0.01, h=1000.0, alpha=0.01, theta=0.01, Q=0.01, Mach=0.1,
+                      qbar=100.0)
+
+
+class Linearization(eqx.Module):
+    """A linear model ``dx = A x + B u, y = C x + D u`` about a trim point, with named states,
+    inputs and outputs (units as the plant: ft, ft/s, rad, rad/s). ``x0``/``u0`` hold the trim."""
+
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    D: jax.Array
+    state_names: tuple = eqx.field(static=True)
+    input_names: tuple = eqx.field(static=True)
+    output_names: tuple = eqx.field(static=True)
+    x0: jax.Array
+    u0: jax.Array
+
+    def to_control(self):
+        """A ``control.StateSpace`` with the same names (needs python-control)."""
+        try:
+            import control
+        except ImportError as err:  # pragma: no cover - depends on the environment
+            raise ImportError("to_control() needs python-control: pip install control") from err
+        import numpy as np
+
+        if np.ndim(self.A) != 2:
+            raise ValueError("to_control() converts one linear model; index the batch first.")
+        return control.ss(np.asarray(self.A), np.asarray(self.B), np.asarray(self.C),
+                          np.asarray(self.D), states=list(self.state_names),
+                          inputs=list(self.input_names), outputs=list(self.output_names))
+
+    def scales(self):
+        """Typical magnitudes of states, inputs and outputs (for balancing the model)."""
+        sx = jnp.array([_scale_of(n, STATE_SCALES) for n in self.state_names])
+        su = jnp.array([_scale_of(n.removesuffix("_c"), _INPUT_SCALES) for n in self.input_names])
+        sy = jnp.array([_scale_of(n, {**STATE_SCALES, **_OUTPUT_SCALES}) for n in self.output_names])
+        return sx, su, sy
+
+
+def _scale_of(name, table):
+    for key in sorted(table, key=len, reverse=True):
+        if name == key or (name.startswith(key) and name[len(key):].isdigit()):
+            return table[key]
+    return 1.0
+
+
+def _parse_inputs(inputs):
+    bad = [n for n in inputs if n not in INPUT_NAMES]
+    if bad or not inputs:
+        raise ValueError(f"Unknown linearization input(s) {bad or inputs}; choose from {INPUT_NAMES}. "
+                         "A '_c' suffix takes the channel through its actuator.")
+    base = [n.removesuffix("_c") for n in inputs]
+    if len(set(base)) != len(base):
+        raise ValueError(f"Inputs {inputs} name the same channel twice.")
+    cfg = dict(phi_actuator="Phi_c" in inputs, surface_actuators="delta_e_c" in inputs,
+               canard_actuator="delta_c_c" in inputs)
+    if "delta_c" in inputs and cfg["surface_actuators"]:
+        raise ValueError("Use delta_c_c together with delta_e_c (both surfaces through their lags), "
+                         "or delta_c with delta_e.")
+    if "delta_c_c" in inputs and not cfg["surface_actuators"] and "delta_e" in inputs:
+        raise ValueError("Use delta_e_c together with delta_c_c (both surfaces through their lags).")
+    return base, cfg
+
+
+def linearize(veh: Vehicle, tp: TrimPoint, *, inputs=("Phi", "delta_e"), outputs=("V", "gamma"),
+              saturation: str = "none") -> Linearization:
+    """Jacobian linearization of the plant about the trim point ``tp``.
+
+    Arguments:
+        veh: the vehicle (the one trimmed, or a perturbed one to linearize off-design).
+        tp: a :class:`TrimPoint` from :func:`trim`.
+        inputs: input channels: ``Phi``, ``delta_e``, ``delta_c`` act directly on the airframe;
+            ``Phi_c``, ``delta_e_c``, ``delta_c_c`` are commands through the actuators (their
+            states are then part of the model). Channels not listed are held at trim. With a
+            non-zero ``veh.k_ec`` the elevator drives the ganged canard too.
+        outputs: any of V, gamma, h, alpha, theta, Q, Mach, qbar, eta<i>, eta_dot<i>.
+        saturation: passed to :func:`dynamics` for the actuator commands ("none": linear model
+            of the unsaturated plant).
+
+    Returns a :class:`Linearization` (A, B, C, D by forward-mode autodiff; vmappable).
+    """
+    base, cfg = _parse_inputs(tuple(inputs))
+    x0 = tp.state(**cfg)
+    u_trim = tp.u
+    if "delta_c" in base and u_trim.delta_c is None:
+        u_trim = Inputs(u_trim.Phi, u_trim.delta_e, jnp.zeros_like(u_trim.delta_e))
+    if cfg["canard_actuator"] and u_trim.delta_c is None:
+        u_trim = Inputs(u_trim.Phi, u_trim.delta_e, jnp.zeros_like(u_trim.delta_e))
+    x0_flat, unravel = ravel_pytree(x0)
+    u0 = jnp.stack([getattr(u_trim, b) for b in base])
+
+    def make_u(du):
+        vals = {k: getattr(u_trim, k) for k in ("Phi", "delta_e", "delta_c")}
+        for i, b in enumerate(base):
+            vals[b] = vals[b] + du[i]
+        return Inputs(**vals)
+
+    def f(xf, du):
+        dx = dynamics(0.0, unravel(xf), make_u(du), veh, saturation=saturation)
+        return ravel_pytree(dx)[0]
+
+    def g(xf, du):
+        return _outputs_of(veh, unravel(xf), make_u(du), tuple(outputs))
+
+    du0 = jnp.zeros(len(base))
+    A = jax.jacfwd(f, argnums=0)(x0_flat, du0)
+    B = jax.jacfwd(f, argnums=1)(x0_flat, du0)
+    C = jax.jacfwd(g, argnums=0)(x0_flat, du0)
+    D = jax.jacfwd(g, argnums=1)(x0_flat, du0)
+    return Linearization(A=A, B=B, C=C, D=D, state_names=state_names(x0), input_names=tuple(inputs),
+                         output_names=tuple(outputs), x0=x0_flat, u0=u0)
+
+
+def _outputs_of(veh, x: State, u: Inputs, names):
+    return outputs(veh, x, u, names)

@@ -1,0 +1,156 @@
+"""Poles and transmission zeros in JAX (vmappable, differentiable).
+
+JAX has no generalized (QZ) eigensolver, so the Rosenbrock pencil
+
+    P(z) = [[A - z I, B], [C, D]]
+
+is reduced to a standard eigenproblem by shift-and-invert: with ``Ps = [[A - s I, B], [C, D]]``
+invertible, ``P(z)`` is singular exactly when ``mu = 1 / (z - s)`` is an eigenvalue of the leading
+``n x n`` block of ``Ps^-1``. Infinite zeros are the eigenvalues ``mu = 0``.
+
+When the system has infinite zeros of order > 1 (e.g. relative degree 3 through an actuator),
+those ``mu = 0`` form Jordan blocks; rounding splits them into spurious "finite" candidates of size
+``eps^(-1/k)`` (about 1e5 for k = 3). Their location depends on the rounding and so on the shift,
+while a true finite zero does not: every candidate is therefore computed with **two different
+shifts** and kept only if the other shift reproduces it (relative distance below ``tol``), and if
+the Rosenbrock matrix is numerically rank deficient there (smallest singular value relative to
+the largest below ``rank_tol``). Non-square systems are first squared down with a fixed
+orthonormal combination of the extra outputs (or inputs); the square-down adds zeros of its own,
+which the rank test on the original pencil removes. The model is balanced by the typical
+magnitudes of its states, inputs and outputs first (zeros are invariant under that scaling).
+
+Returned zeros are differentiable (through ``jnp.linalg.eig``) for square systems; the validity
+mask is not (it is a decision).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._linearize import Linearization
+
+
+class PoleZero(eqx.Module):
+    """Poles (eigenvalues of A) and transmission zeros of a linear model.
+
+    ``zeros`` has one slot per state; slots that do not hold a finite zero contain complex
+    infinity and are ``False`` in ``is_zero``. For one system ``finite_zeros()`` gives just the
+    zeros; for a batch (leading axes) it gives the flattened cloud of all members' zeros.
+    """
+
+    poles: jax.Array
+    zeros: jax.Array
+    is_zero: jax.Array
+
+    def finite_zeros(self) -> np.ndarray:
+        """The finite transmission zeros as a numpy array (sorted by real part for one system)."""
+        z = np.asarray(self.zeros)[np.asarray(self.is_zero)]
+        return z[np.argsort(z.real, kind="stable")] if np.ndim(self.zeros) == 1 else z
+
+    def n_zeros(self):
+        """Number of finite zeros (per member for a batch)."""
+        return jnp.sum(self.is_zero, axis=-1)
+
+    def rightmost_zero(self):
+        """The finite zero with the largest real part (differentiable; ``-inf`` if there is none)."""
+        re = jnp.where(self.is_zero, jnp.real(self.zeros), -jnp.inf)
+        idx = jnp.argmax(re, axis=-1)
+        return jnp.take_along_axis(self.zeros, idx[..., None], axis=-1)[..., 0]
+
+
+def _balanced(lin: Linearization):
+    sx, su, sy = lin.scales()
+    A = lin.A * sx[None, :] / sx[:, None]
+    B = lin.B * su[None, :] / sx[:, None]
+    C = lin.C * sx[None, :] / sy[:, None]
+    D = lin.D * su[None, :] / sy[:, None]
+    return A, B, C, D
+
+
+def _square_down(B, C, D):
+    n, m = B.shape
+    p = C.shape[0]
+    if p == m:
+        return B, C, D
+    k, big = min(p, m), max(p, m)
+    # A fixed, well-conditioned combination (deterministic: no key needed).
+    W = np.linalg.qr(np.random.default_rng(12345).standard_normal((big, k)))[0]
+    W = jnp.asarray(W)
+    if p > m:
+        return B, W.T @ C, W.T @ D
+    return B @ W, C, D @ W
+
+
+def _candidates(A, B, C, D, s):
+    """Candidate finite zeros ``s + 1/mu`` and a mask of the eigenvalues ``mu`` that are not 0."""
+    n, m = B.shape
+    top = jnp.concatenate([A - s * jnp.eye(n), B], axis=1)
+    bottom = jnp.concatenate([C, D], axis=1)
+    Ps = jnp.concatenate([top, bottom], axis=0)
+    rhs = jnp.concatenate([jnp.eye(n), jnp.zeros((m, n))], axis=0)
+    W = jnp.linalg.solve(Ps, rhs)[:n, :]  # leading n x n block of Ps^-1
+    mu = jnp.linalg.eigvals(W)
+    big = jnp.abs(mu) > 1e-14 * (1.0 + jnp.max(jnp.abs(W)))
+    mu_safe = jnp.where(big, mu, 1.0)
+    return jnp.where(big, s + 1.0 / mu_safe, jnp.inf + 0j), big
+
+
+def _rank_ratio(A, B, C, D, z):
+    n = A.shape[0]
+    top = jnp.concatenate([A.astype(complex) - z * jnp.eye(n), B.astype(complex)], axis=1)
+    bottom = jnp.concatenate([C, D], axis=1).astype(complex)
+    R = jnp.concatenate([top, bottom], axis=0)
+    sv = jnp.linalg.svd(R, compute_uv=False)
+    k = min(R.shape) - 1
+    return sv[k] / sv[0]
+
+
+def _zeros_one(A, B, C, D, tol, rank_tol):
+    n = A.shape[0]
+    As, Bs, Cs, Ds = A, B, C, D
+    Bq, Cq, Dq = _square_down(Bs, Cs, Ds)
+    rho = 1.0 + jnp.max(jnp.sum(jnp.abs(As), axis=1))
+    rho = jax.lax.stop_gradient(rho)
+    z1, ok1 = _candidates(As, Bq, Cq, Dq, 0.6180339887 * rho + 0.1)
+    z2, ok2 = _candidates(As, Bq, Cq, Dq, -1.4142135624 * rho - 0.3)
+    z1s = jnp.where(ok1, z1, 0.0)
+    z2s = jnp.where(ok2, z2, 0.0)
+    dist = jnp.abs(z1s[:, None] - z2s[None, :]) / (1.0 + jnp.abs(z1s[:, None]))
+    dist = jnp.where(ok2[None, :], dist, jnp.inf)
+    matched = ok1 & (jnp.min(dist, axis=1) < tol)
+    ratio = jax.vmap(lambda z: _rank_ratio(As, Bs, Cs, Ds, z))(jax.lax.stop_gradient(z1s))
+    valid = matched & (ratio < rank_tol)
+    zeros = jnp.where(valid, z1s, jnp.inf + 0j)
+    # Order: finite zeros first, by real part (a fixed-shape, vmappable layout).
+    key = jnp.where(valid, jnp.real(z1s), jnp.inf)
+    order = jnp.argsort(jax.lax.stop_gradient(key), stable=True)
+    del n
+    return zeros[order], valid[order]
+
+
+def transmission_zeros(lin: Linearization, *, tol: float = 1e-6, rank_tol: float = 1e-7):
+    """Finite transmission zeros of ``lin``: ``(zeros, is_zero)`` arrays of length n (see
+    :class:`PoleZero`). ``tol`` is the relative agreement required between the two shifts and
+    ``rank_tol`` the relative smallest singular value of the Rosenbrock matrix at a zero."""
+    A, B, C, D = _balanced(lin)
+    f = lambda A, B, C, D: _zeros_one(A, B, C, D, tol, rank_tol)
+    for _ in range(A.ndim - 2):
+        f = jax.vmap(f)
+    return f(A, B, C, D)
+
+
+def poles_zeros(lin: Linearization, *, tol: float = 1e-6, rank_tol: float = 1e-7) -> PoleZero:
+    """Poles (eigenvalues of A) and transmission zeros of a :class:`Linearization`.
+
+    Works for one model or a batch (leading axes); vmappable and jittable. Zeros at the origin,
+    repeated zeros and systems without finite zeros are handled; see the module notes for the
+    method and the meaning of ``tol``/``rank_tol``.
+    """
+    if lin.A.ndim < 2:
+        raise ValueError("poles_zeros needs a Linearization (A must be at least 2-D).")
+    poles = jnp.linalg.eigvals(lin.A)
+    zeros, is_zero = transmission_zeros(lin, tol=tol, rank_tol=rank_tol)
+    return PoleZero(poles=poles, zeros=zeros, is_zero=is_zero)
