@@ -36,3 +36,12 @@ from ._linearize import linearize as linearize
 from ._zeros import PoleZero as PoleZero
 from ._zeros import poles_zeros as poles_zeros
 from ._zeros import transmission_zeros as transmission_zeros
+from . import controllers as controllers
+from . import references as references
+from . import scenarios as scenarios
+from ._riccati import care as care
+from ._riccati import lqr as lqr
+from ._simulate import SimResult as SimResult
+from ._simulate import Simulation as Simulation
+from ._simulate import simulate as simulate
+from ._simulate import simulate_ensemble as simulate_ensemble

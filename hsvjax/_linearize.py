@@ -7,7 +7,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from ._dynamics import STATE_SCALES, Inputs, State, dynamics, outputs, state_names
+from ._dynamics import STATE_SCALES, Inputs, dynamics, state_names
+from ._dynamics import outputs as outputs_fn
 from ._trim import TrimPoint
 from ._vehicle import Vehicle
 
@@ -80,6 +81,7 @@ def _parse_inputs(inputs):
     return base, cfg
 
 
+@eqx.filter_jit
 def linearize(veh: Vehicle, tp: TrimPoint, *, inputs=("Phi", "delta_e"), outputs=("V", "gamma"),
               saturation: str = "none") -> Linearization:
     """Jacobian linearization of the plant about the trim point ``tp``.
@@ -118,7 +120,7 @@ def linearize(veh: Vehicle, tp: TrimPoint, *, inputs=("Phi", "delta_e"), outputs
         return ravel_pytree(dx)[0]
 
     def g(xf, du):
-        return _outputs_of(veh, unravel(xf), make_u(du), tuple(outputs))
+        return outputs_fn(veh, unravel(xf), make_u(du), tuple(outputs))
 
     du0 = jnp.zeros(len(base))
     A = jax.jacfwd(f, argnums=0)(x0_flat, du0)
@@ -128,6 +130,3 @@ def linearize(veh: Vehicle, tp: TrimPoint, *, inputs=("Phi", "delta_e"), outputs
     return Linearization(A=A, B=B, C=C, D=D, state_names=state_names(x0), input_names=tuple(inputs),
                          output_names=tuple(outputs), x0=x0_flat, u0=u0)
 
-
-def _outputs_of(veh, x: State, u: Inputs, names):
-    return outputs(veh, x, u, names)

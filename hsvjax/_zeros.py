@@ -142,6 +142,7 @@ def transmission_zeros(lin: Linearization, *, tol: float = 1e-6, rank_tol: float
     return f(A, B, C, D)
 
 
+@eqx.filter_jit
 def poles_zeros(lin: Linearization, *, tol: float = 1e-6, rank_tol: float = 1e-7) -> PoleZero:
     """Poles (eigenvalues of A) and transmission zeros of a :class:`Linearization`.
 

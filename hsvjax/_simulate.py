@@ -1,0 +1,233 @@
+"""Closed-loop simulation: plant + controller integrated together with diffrax.
+
+The plant starts trimmed at the scenario's initial condition (actuator states at rest). The
+combined state ``(plant State, controller state)`` is integrated in *scaled* form (each entry
+divided by its typical magnitude), so ``rtol``/``atol`` mean the same for altitude (~1e5 ft) and
+angles (~1e-2 rad). The default solver is Tsit5 with a PID step-size controller and a maximum step
+(seed 000 used Dormand–Prince with max step 0.1 s).
+
+A run that departs — a non-finite state, alpha outside the vehicle's fit envelope or Mach outside
+the scenario's envelope — stops at that moment through a diffrax event and is flagged; too many
+steps is flagged as well. Saved samples after the end of a run are NaN and ``res.valid`` is False
+there. In an ensemble, every member has its own flag and the others are unaffected.
+
+Saturation and gradients: the actuator commands are clipped to the vehicle's limits inside the
+plant. With ``saturation="hard"`` (the default, the physical plant) the derivative of a clipped
+command is zero — the true derivative of that plant, which carries no information about a
+saturated channel. For gain tuning use ``saturation="smooth"``: a C-infinity clip
+(:func:`hsvjax.smooth_clip`) whose derivative is never exactly zero, so gradient steps can move a
+design out of saturation. No jump times are declared: both variants are continuous in the state.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import atmosphere
+from ._dynamics import Forces, Inputs, State, actual_inputs, dynamics, forces, state_scale
+from ._trim import TrimResult, trim
+from ._vehicle import Vehicle
+from .controllers.base import Controller, measure
+from .references import Reference
+
+
+class SimResult(eqx.Enumeration):
+    """Outcome of a simulation."""
+
+    successful = ""
+    departed = "the vehicle departed (non-finite state, alpha or Mach outside the envelope)"
+    max_steps_reached = "the solver took the maximum number of steps (stiff or diverging run)"
+    trim_failed = "the initial trim failed or was infeasible"
+    solver_failed = "the ODE solver failed"
+
+
+class Simulation(eqx.Module):
+    """A simulated trajectory on the save grid ``ts`` (s).
+
+    ``x`` plant states (:class:`hsvjax.State` of time series: ``res.x.V``, ``res.x.alpha``, ...),
+    ``xc`` controller states, ``u_cmd`` commanded inputs (before saturation), ``u`` actual inputs
+    seen by the airframe (actuator outputs), ``ref`` the scenario's reference, ``forces``
+    (:class:`hsvjax.Forces`), ``result`` (:class:`SimResult`), ``t_end`` the time the run reached,
+    ``valid`` the mask of samples before ``t_end``, ``num_steps`` the solver steps taken.
+    """
+
+    ts: jax.Array
+    x: State
+    xc: object
+    u_cmd: Inputs
+    u: Inputs
+    ref: Reference
+    forces: Forces
+    result: SimResult
+    t_end: jax.Array
+    valid: jax.Array
+    num_steps: jax.Array
+
+    @property
+    def ok(self):
+        return self.result == SimResult.successful
+
+    @property
+    def gamma(self):
+        return self.x.theta - self.x.alpha
+
+    @property
+    def mach(self):
+        return atmosphere.mach(self.x.h, self.x.V)
+
+
+def _scale_tree(tree, scale, op):
+    return jax.tree_util.tree_map(op, tree, scale)
+
+
+def initial_state(veh: Vehicle, scenario, tp):
+    """Plant state at t = 0 for a scenario: the trim with the scenario's actuator states."""
+    return tp.state(phi_actuator=scenario.actuators, surface_actuators=scenario.actuators,
+                    canard_actuator=scenario.actuators and scenario.canard_input)
+
+
+def closed_loop_rhs(veh, ctrl, scenario, saturation):
+    """The closed-loop vector field ``(t, (x, xc)) -> (x_dot, xc_dot)`` in plant units."""
+
+    def rhs(t, y):
+        x, xc = y
+        r = scenario.reference(t)
+        u, xc_dot = ctrl.step(t, measure(ctrl, x), xc, r)
+        if scenario.canard_input and u.delta_c is None:
+            u = Inputs(u.Phi, u.delta_e, jnp.zeros_like(u.delta_e))
+        return dynamics(t, x, u, veh, saturation=saturation), xc_dot
+
+    return rhs
+
+
+def _departed(veh, scenario, x: State):
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree_util.tree_leaves(x)]))
+    mach = atmosphere.mach(x.h, x.V)
+    out = ((x.alpha < veh.alpha_min) | (x.alpha > veh.alpha_max)
+           | (mach < scenario.mach_range[0]) | (mach > scenario.mach_range[1]))
+    return (~finite) | out
+
+
+@eqx.filter_jit
+def _simulate(veh, ctrl, scenario, solver, rtol, atol, max_step, max_steps, saturation, adjoint):
+    veh = scenario.apply_limits(veh)
+    tp = trim(veh, scenario.condition, throw=False, delta_c=0.0 if scenario.canard_input else None)
+    x0 = initial_state(veh, scenario, tp)
+    xc0 = ctrl.init(tp, scenario.reference(0.0))
+    y0 = (x0, xc0)
+    scale = (state_scale(x0), ctrl.state_scale(xc0))
+    rhs = closed_loop_rhs(veh, ctrl, scenario, saturation)
+
+    def term_fn(t, z, args):
+        y = _scale_tree(z, scale, lambda a, s: a * s)
+        dy = rhs(t, y)
+        return _scale_tree(dy, scale, lambda a, s: a / s)
+
+    def cond_fn(t, z, args, **kwargs):
+        x = _scale_tree(z, scale, lambda a, s: a * s)[0]
+        return _departed(veh, scenario, x)
+
+    z0 = _scale_tree(y0, scale, lambda a, s: a / s)
+    ts = jnp.linspace(0.0, scenario.duration, scenario.n_save)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(term_fn), solver, t0=0.0, t1=scenario.duration, dt0=min(0.01, max_step),
+        y0=z0, saveat=diffrax.SaveAt(ts=ts, t1=True),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, dtmax=max_step),
+        max_steps=max_steps, event=diffrax.Event(cond_fn), throw=False, adjoint=adjoint,
+    )
+    ys = _scale_tree(sol.ys, scale, lambda a, s: a * s)
+    t_end = sol.ts[-1]
+    valid = ts <= t_end + 1e-9
+    x_t, xc_t = jax.tree_util.tree_map(lambda a: a[:-1], ys)
+    # Replace samples after the end of the run (diffrax fills them with inf) by NaN, explicitly.
+    nanfill = lambda a: jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, jnp.nan)
+    x_t = jax.tree_util.tree_map(nanfill, x_t)
+    xc_t = jax.tree_util.tree_map(nanfill, xc_t)
+    safe = lambda a: jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, a[0])
+    x_s = jax.tree_util.tree_map(safe, x_t)
+    xc_s = jax.tree_util.tree_map(safe, xc_t)
+    refs = jax.vmap(scenario.reference)(ts)
+
+    def post(t, x, xc, r):
+        u, _ = ctrl.step(t, measure(ctrl, x), xc, r)
+        if scenario.canard_input and u.delta_c is None:
+            u = Inputs(u.Phi, u.delta_e, jnp.zeros_like(u.delta_e))
+        ua = actual_inputs(veh, x, u)
+        return u, ua, forces(veh, x, ua.Phi, ua.delta_e, ua.delta_c)
+
+    u_cmd, u_act, f = jax.vmap(post)(ts, x_s, xc_s, refs)
+    u_cmd, u_act, f = jax.tree_util.tree_map(nanfill, (u_cmd, u_act, f))
+
+    R = SimResult
+    ok = sol.result == diffrax.RESULTS.successful
+    event = sol.result == diffrax.RESULTS.event_occurred
+    maxs = sol.result == diffrax.RESULTS.max_steps_reached
+    result = R.where(~tp.converged, R.trim_failed,
+                     R.where(ok, R.successful,
+                             R.where(event, R.departed, R.where(maxs, R.max_steps_reached, R.solver_failed))))
+    return Simulation(ts=ts, x=x_t, xc=xc_t, u_cmd=u_cmd, u=u_act, ref=refs, forces=f, result=result,
+                      t_end=t_end, valid=valid, num_steps=sol.stats["num_steps"])
+
+
+def simulate(veh: Vehicle, ctrl: Controller, scenario, *, solver=None, rtol: float = 1e-7,
+             atol: float = 1e-7, max_step: float | None = None, max_steps: int = 20_000,
+             saturation: str = "hard", adjoint=None, throw: bool = False) -> Simulation:
+    """Fly ``ctrl`` on the plant ``veh`` through ``scenario``.
+
+    Arguments:
+        veh: the plant (possibly a perturbed vehicle; the controller keeps its own design data).
+        ctrl: a :class:`hsvjax.controllers.Controller`.
+        scenario: a :class:`hsvjax.scenarios.Scenario` (e.g. ``hj.scenarios.get("parker_climb")``).
+        solver: a diffrax solver (default ``diffrax.Tsit5()``).
+        rtol, atol: tolerances on the *scaled* state (relative to each state's typical size).
+        max_step: largest step (s); default the scenario's (0.1 s for seed 000's runs).
+        max_steps: solver step cap (explicit, as reverse-mode differentiation needs).
+        saturation: "hard" (physical clip), "smooth" (for gradient-based tuning) or "none".
+        adjoint: diffrax adjoint (default ``RecursiveCheckpointAdjoint()``: checkpointed backprop).
+        throw: raise when the run is not successful (default: return the flagged result).
+
+    Returns a :class:`Simulation`.
+    """
+    if not isinstance(ctrl, Controller):
+        raise TypeError("simulate(veh, ctrl, scenario): ctrl must be an hsvjax.controllers.Controller.")
+    solver = diffrax.Tsit5() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    max_step = scenario.max_step if max_step is None else max_step
+    res = _simulate(veh, ctrl, scenario, solver, rtol, atol, max_step, max_steps, saturation, adjoint)
+    if throw:
+        if res.result.is_traced():
+            res = res.result.error_if(res, res.result != SimResult.successful)
+        elif not bool(jnp.all(res.result == SimResult.successful)):
+            raise RuntimeError(f"Simulation of {scenario.name!r} ended early at t = "
+                               f"{float(jnp.min(res.t_end)):.2f} s: {SimResult[res.result]}")
+    return res
+
+
+def simulate_ensemble(vehicles: Vehicle, ctrl: Controller, scenario, *, controller_batched: bool = False,
+                      batch_size: int = 64, **kwargs) -> Simulation:
+    """:func:`simulate` over a batch of vehicles (leading axis on every leaf) and/or a batch of
+    controllers (``controller_batched=True``: every array leaf of ``ctrl`` has the leading axis,
+    as ``jax.vmap`` of a constructor gives). Members run ``batch_size`` at a time (vmapped
+    chunks in one compiled loop), so memory stays bounded for large ensembles. Every member has its
+    own ``result``; a failed member does not affect the others. Pass ``vehicles`` unbatched to
+    sweep gains only."""
+    veh_batched = jnp.ndim(vehicles.m) == 1
+    if not veh_batched and not controller_batched:
+        raise ValueError("simulate_ensemble needs a batched vehicle and/or controller_batched=True; "
+                         "use simulate() for one run.")
+    kwargs.setdefault("throw", False)
+    if kwargs["throw"]:
+        raise ValueError("simulate_ensemble flags failed members instead of raising; drop throw=True.")
+    ctrl_arrays, ctrl_static = eqx.partition(ctrl, eqx.is_array)
+
+    def one(members):
+        v, c = members
+        v = vehicles if v is None else v
+        c = eqx.combine(ctrl_arrays if c is None else c, ctrl_static)
+        return simulate(v, c, scenario, **kwargs)
+
+    xs = (vehicles if veh_batched else None, ctrl_arrays if controller_batched else None)
+    return jax.lax.map(one, xs, batch_size=batch_size)

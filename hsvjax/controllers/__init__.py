@@ -1,0 +1,6 @@
+"""Controllers: the interface (:class:`Controller`) and the seed papers' families."""
+
+from .base import Controller as Controller
+from .base import measure as measure
+from .feedback_linearization import FeedbackLinearization as FeedbackLinearization
+from .feedback_linearization import FLState as FLState

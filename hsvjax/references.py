@@ -1,0 +1,201 @@
+"""Reference generators: pure, differentiable functions of time, and linear reference filters.
+
+Time functions (``step``, ``smooth_step``, ``ramp``, ``piecewise``) take ``t`` in seconds and
+return arrays; they compose by ordinary arithmetic. Filters (:class:`ReferenceModel`,
+:class:`Prefilter`) are small linear systems whose states the *controller* integrates; they
+supply the filtered reference and its derivatives.
+
+:class:`ClimbProfile` is seed 000's climb (scenario S1): constant dynamic pressure at 50 ft/s
+climb until Mach 10, then constant Mach at 139 ft/s until the level-off altitude, with smooth
+(tanh) corners.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+
+from . import atmosphere
+
+
+class Reference(eqx.Module):
+    """Reference commands at one time: V (ft/s), gamma (rad), h (ft), Mach; unused entries 0."""
+
+    V: jax.Array
+    gamma: jax.Array
+    h: jax.Array
+    mach: jax.Array
+
+
+def step(t, t0, before, after):
+    """Ideal step from ``before`` to ``after`` at ``t0``."""
+    return jnp.where(t < t0, before, after)
+
+
+def smooth_step(t, t0, width):
+    """0 → 1 around ``t0``: ``0.5 (1 + tanh(2 (t - t0) / width))`` (about ``width`` seconds wide)."""
+    return 0.5 * (1.0 + jnp.tanh(2.0 * (t - t0) / width))
+
+
+def integral_smooth_step(t, t0, width):
+    """Antiderivative of :func:`smooth_step` that is 0 far before ``t0`` (numerically stable)."""
+    s = 2.0 * (t - t0) / width
+    # 0.5 (t - t0) + (width/4) log cosh(s) + (width/4) log 2, written stably.
+    logcosh = jnp.abs(s) + jnp.log1p(jnp.exp(-2.0 * jnp.abs(s))) - jnp.log(2.0)
+    return 0.5 * (t - t0) + 0.25 * width * (logcosh + jnp.log(2.0))
+
+
+def ramp(t, t0, slope, t1=None):
+    """Ramp starting at ``t0`` with ``slope`` (units/s), held after ``t1`` if given."""
+    tt = jnp.maximum(t - t0, 0.0)
+    if t1 is not None:
+        tt = jnp.minimum(tt, t1 - t0)
+    return slope * tt
+
+
+def piecewise(t, breaks, pieces):
+    """``pieces[i](t)`` on ``[breaks[i], breaks[i+1])`` (the last piece extends to infinity).
+
+    ``breaks`` is increasing with ``len(pieces)`` entries; all pieces are evaluated, so keep them
+    finite everywhere.
+    """
+    if len(breaks) != len(pieces):
+        raise ValueError("piecewise needs one break (start time) per piece.")
+    out = pieces[0](t)
+    for b, piece in zip(breaks[1:], pieces[1:]):
+        out = jnp.where(t >= b, piece(t), out)
+    return out
+
+
+class ReferenceModel(eqx.Module):
+    """Unity-DC-gain low-pass filter with a triple real pole at ``omega`` (rad/s):
+    ``y''' = omega^3 (r - y) - 3 omega^2 y' - 3 omega y''``. State ``(y, y', y'')``; gives the
+    filtered command and its first three derivatives (CONTROLLERS.md C1, seed 000)."""
+
+    omega: jax.Array
+
+    def derivative(self, state, r):
+        y, yd, ydd = state[..., 0], state[..., 1], state[..., 2]
+        w = self.omega
+        yddd = w**3 * (r - y) - 3.0 * w**2 * yd - 3.0 * w * ydd
+        return jnp.stack([yd, ydd, yddd], axis=-1)
+
+    @staticmethod
+    def at_rest(value):
+        value = jnp.asarray(value, dtype=float)
+        return jnp.stack([value, jnp.zeros_like(value), jnp.zeros_like(value)], axis=-1)
+
+
+class Prefilter(eqx.Module):
+    """Second-order command prefilter ``y'' = omega^2 (r - y) - 2 zeta omega y'`` (seeds 002/003:
+    omega = 0.03 rad/s, zeta = 0.95). State ``(y, y')``."""
+
+    omega: jax.Array
+    zeta: jax.Array
+
+    def derivative(self, state, r):
+        y, yd = state[..., 0], state[..., 1]
+        ydd = self.omega**2 * (r - y) - 2.0 * self.zeta * self.omega * yd
+        return jnp.stack([yd, ydd], axis=-1)
+
+    @staticmethod
+    def at_rest(value):
+        value = jnp.asarray(value, dtype=float)
+        return jnp.stack([value, jnp.zeros_like(value)], axis=-1)
+
+
+class ClimbProfile(eqx.Module):
+    """Seed 000's climb (S1) as commands V_ref(t), gamma_ref(t), h_ref(t).
+
+    Climb rate blends 50 → 139 → 0 ft/s with smooth steps of ``width`` seconds centred on the
+    Mach-10 time ``t_mach`` and the level-off time ``t_level`` (found at construction). Until
+    ``t_mach`` the speed holds ``qbar``; after it, Mach ``mach_hold`` (1976 atmosphere), blended with
+    the same smooth step. ``gamma_ref = asin(hdot_ref / V_ref)``.
+    """
+
+    h0: jax.Array
+    qbar: jax.Array
+    mach_hold: jax.Array
+    rates: jax.Array  # (3,) ft/s: first leg, second leg, final
+    t_mach: jax.Array
+    t_level: jax.Array
+    width: jax.Array
+    rho0: jax.Array
+    h_rho0: jax.Array
+    hs: jax.Array
+
+    @classmethod
+    def seed000(cls, *, h0=85_000.0, qbar=2000.0, mach_hold=10.0, rates=(50.0, 139.0, 0.0),
+                h_level=115_000.0, width=10.0, rho0=atmosphere.RHO0, h_rho0=atmosphere.H0,
+                hs=atmosphere.HS):
+        """Build the profile, solving for the Mach-10 and level-off times."""
+        r1, r2, _ = rates
+
+        def v_q(h):
+            return float(np.sqrt(2 * qbar / (rho0 * np.exp(-(h - h_rho0) / hs))))
+
+        def mach_gap(t):
+            h = h0 + r1 * t
+            return v_q(h) / float(atmosphere.speed_of_sound(h)) - mach_hold
+
+        t_mach = scipy.optimize.brentq(mach_gap, 0.0, 5000.0)
+        # Level-off time from the blended climb: h(t) = h0 + r1 t + (r2 - r1) I(t - t_mach)
+        prof = dict(h0=h0, qbar=qbar, mach_hold=mach_hold, rates=jnp.asarray(rates, dtype=float),
+                    t_mach=jnp.asarray(t_mach), t_level=jnp.asarray(1e9), width=jnp.asarray(width),
+                    rho0=jnp.asarray(rho0), h_rho0=jnp.asarray(h_rho0), hs=jnp.asarray(hs))
+        tmp = cls(**{k: jnp.asarray(v, dtype=float) for k, v in prof.items()})
+        t_level = scipy.optimize.brentq(lambda t: float(tmp.h(t)) - h_level, t_mach, 1e5)
+        prof["t_level"] = jnp.asarray(t_level)
+        return cls(**{k: jnp.asarray(v, dtype=float) for k, v in prof.items()})
+
+    def hdot(self, t):
+        r1, r2, r3 = self.rates[0], self.rates[1], self.rates[2]
+        return (r1 + (r2 - r1) * smooth_step(t, self.t_mach, self.width)
+                + (r3 - r2) * smooth_step(t, self.t_level, self.width))
+
+    def h(self, t):
+        r1, r2, r3 = self.rates[0], self.rates[1], self.rates[2]
+        return (self.h0 + r1 * t + (r2 - r1) * integral_smooth_step(t, self.t_mach, self.width)
+                + (r3 - r2) * integral_smooth_step(t, self.t_level, self.width)
+                - (r2 - r1) * integral_smooth_step(0.0, self.t_mach, self.width)
+                - (r3 - r2) * integral_smooth_step(0.0, self.t_level, self.width))
+
+    def V(self, t):
+        h = self.h(t)
+        v_q = jnp.sqrt(2.0 * self.qbar / (self.rho0 * jnp.exp(-(h - self.h_rho0) / self.hs)))
+        v_m = self.mach_hold * atmosphere.speed_of_sound(h)
+        w = smooth_step(t, self.t_mach, self.width)
+        return (1.0 - w) * v_q + w * v_m
+
+    def __call__(self, t) -> Reference:
+        V = self.V(t)
+        h = self.h(t)
+        return Reference(V=V, gamma=jnp.arcsin(self.hdot(t) / V), h=h, mach=atmosphere.mach(h, V))
+
+
+class ConstantMachGamma(eqx.Module):
+    """Hold Mach ``mach`` while the flight-path angle steps smoothly from ``gamma0`` to ``gamma1``
+    (rad) at ``t_step`` over ``width`` seconds (``width = 0``: ideal step). V_ref follows the Mach
+    at the current reference altitude ``h0`` (ft)."""
+
+    mach: jax.Array
+    gamma0: jax.Array
+    gamma1: jax.Array
+    t_step: jax.Array
+    width: jax.Array
+    h0: jax.Array
+    V0: jax.Array
+
+    def __call__(self, t) -> Reference:
+        w = jnp.where(self.width > 0, smooth_step(t, self.t_step, jnp.maximum(self.width, 1e-9)),
+                      step(t, self.t_step, 0.0, 1.0))
+        gamma = self.gamma0 + (self.gamma1 - self.gamma0) * w
+        return Reference(V=self.V0 + 0.0 * t, gamma=gamma, h=self.h0 + 0.0 * t, mach=self.mach + 0.0 * t)
+
+
+def sample(ref, ts):
+    """Evaluate a reference callable on an array of times (vmapped)."""
+    return jax.vmap(ref)(jnp.asarray(ts, dtype=float))

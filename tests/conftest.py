@@ -1,0 +1,47 @@
+"""Shared test set-up: float64, fixed keys, session-scoped vehicles and trims (compiled once)."""
+
+import os
+import pathlib
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+_cache = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
+jax.config.update("jax_compilation_cache_dir", os.environ.get("HSVJAX_JAX_CACHE", str(_cache)))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+import pytest  # noqa: E402
+
+import hsvjax as hj  # noqa: E402
+
+NOMINAL = dict(h=85_000.0, V=7702.0808)
+
+
+@pytest.fixture(scope="session")
+def key():
+    return jax.random.key(20261214)
+
+
+@pytest.fixture(scope="session")
+def parker():
+    return hj.presets.parker2007()
+
+
+@pytest.fixture(scope="session")
+def three():
+    return hj.presets.three_mode()
+
+
+@pytest.fixture(scope="session")
+def nominal_condition():
+    return hj.FlightCondition(**NOMINAL)
+
+
+@pytest.fixture(scope="session")
+def parker_trim(parker, nominal_condition):
+    return hj.trim(parker, nominal_condition)
+
+
+@pytest.fixture(scope="session")
+def three_trim(three, nominal_condition):
+    return hj.trim(three, nominal_condition)
