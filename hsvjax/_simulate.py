@@ -133,13 +133,14 @@ def _simulate(veh, ctrl, scenario, solver, rtol, atol, max_step, max_steps, satu
     z0 = _scale_tree(y0, scale, lambda a, s: a / s)
     ts = jnp.linspace(0.0, scenario.duration, scenario.n_save)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(term_fn), solver, t0=0.0, t1=scenario.duration, dt0=min(0.01, max_step),
+        diffrax.ODETerm(term_fn), solver, t0=0.0, t1=scenario.duration, dt0=jnp.minimum(0.01, max_step),
         y0=z0, saveat=diffrax.SaveAt(ts=ts, t1=True),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, dtmax=max_step),
         max_steps=max_steps, event=diffrax.Event(cond_fn), throw=False, adjoint=adjoint,
     )
     ys = _scale_tree(sol.ys, scale, lambda a, s: a * s)
-    t_end = sol.ts[-1]
+    # diffrax puts the final (t1 or event-time) save right after the last grid save it made.
+    t_end = jnp.max(jnp.where(jnp.isfinite(sol.ts), sol.ts, -jnp.inf))
     valid = ts <= t_end + 1e-9
     x_t, xc_t = jax.tree_util.tree_map(lambda a: a[:-1], ys)
     # Replace samples after the end of the run (diffrax fills them with inf) by NaN, explicitly.
@@ -196,6 +197,8 @@ def simulate(veh: Vehicle, ctrl: Controller, scenario, *, solver=None, rtol: flo
     solver = diffrax.Tsit5() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     max_step = scenario.max_step if max_step is None else max_step
+    # Numbers as arrays so that changing them does not recompile.
+    rtol, atol, max_step = (jnp.asarray(v, dtype=float) for v in (rtol, atol, max_step))
     res = _simulate(veh, ctrl, scenario, solver, rtol, atol, max_step, max_steps, saturation, adjoint)
     if throw:
         if res.result.is_traced():

@@ -10,6 +10,8 @@ includes actuator dynamics, the departure envelope and the default maximum step.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -47,8 +49,7 @@ class Scenario(eqx.Module):
 
     def with_duration(self, duration: float, n_save: int | None = None) -> "Scenario":
         """The same scenario over another duration (s)."""
-        return eqx.tree_at(lambda s: (s.duration, s.n_save), self,
-                           (float(duration), int(n_save or self.n_save)))
+        return dataclasses.replace(self, duration=float(duration), n_save=int(n_save or self.n_save))
 
 
 def parker_climb(veh: Vehicle | None = None, *, duration: float = 400.0, n_save: int = 401) -> Scenario:

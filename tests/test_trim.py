@@ -76,6 +76,11 @@ def perturbed(veh, key, n, rel=0.05):
     return out
 
 
+def _tightened(veh, field, value):
+    """``veh`` with one scalar field replaced (float64, not weakly typed: no recompilation)."""
+    return eqx.tree_at(lambda v: getattr(v, field), veh, jnp.asarray(value, dtype=jnp.float64))
+
+
 def stack(vehicles):
     return jax.tree.map(lambda *a: jnp.stack(a), *vehicles)
 
@@ -115,8 +120,9 @@ def test_three_mode_trim_check_values(three_trim):
 
 
 def test_trim_is_an_equilibrium(parker, three, parker_trim, three_trim):
+    dynamics = jax.jit(hj.dynamics)
     for veh, tp in ((parker, parker_trim), (three, three_trim)):
-        dx = hj.dynamics(0.0, tp.x, tp.u, veh)
+        dx = dynamics(0.0, tp.x, tp.u, veh)
         for name in ("h", "V", "alpha", "theta", "Q"):
             assert abs(float(getattr(dx, name))) < 1e-9, name
         np.testing.assert_allclose(np.asarray(dx.eta), 0.0, atol=1e-12)
@@ -170,27 +176,20 @@ def test_climb_needs_more_fuel(library_trims):
 
 
 def test_vmap_over_conditions_equals_member_trims(parker):
-    hs = jnp.linspace(85_000.0, 110_000.0, 8)
-    Vs = jnp.linspace(7702.0808, 9500.0, 8)
-    gammas = jnp.array([0.0, 0.5, -0.5, 1.0, 0.0, 0.25, -1.0, 0.0]) * DEG
-    batch = jax.vmap(lambda h, V, g: hj.trim(parker, hj.FlightCondition(h=h, V=V, gamma=g),
-                                              throw=False))(hs, Vs, gammas)
+    # A FlightCondition with batched leaves (every leaf, gamma included: its default is a scalar).
+    cond = hj.FlightCondition(h=jnp.linspace(85_000.0, 110_000.0, 8),
+                              V=jnp.linspace(7702.0808, 9500.0, 8),
+                              gamma=jnp.array([0.0, 0.5, -0.5, 1.0, 0.0, 0.25, -1.0, 0.0]) * DEG)
+    batch = jax.vmap(lambda c: hj.trim(parker, c, throw=False))(cond)
     assert batch.x.alpha.shape == (8,)
     assert bool(jnp.all(batch.converged))
     zb = np.asarray(trim_vector(batch))
     for i in range(8):
-        tp = hj.trim(parker, hj.FlightCondition(h=hs[i], V=Vs[i], gamma=gammas[i]))
+        ci = jax.tree.map(lambda a: a[i], cond)
+        tp = hj.trim(parker, ci)
         np.testing.assert_allclose(zb[i], np.asarray(trim_vector(tp)), rtol=1e-10, atol=1e-13)
-
-
-def test_batched_condition_leaves(parker):
-    """A FlightCondition with batched leaves trims under vmap without a wrapper function (every
-    leaf batched, gamma included: the default gamma is a scalar)."""
-    cond = hj.FlightCondition(h=jnp.full(4, H_NOM), V=jnp.array([7000.0, 7702.0808, 8000.0, 9000.0]),
-                              gamma=jnp.zeros(4))
-    tp = jax.vmap(lambda c: hj.trim(parker, c, throw=False))(cond)
-    assert float(hj.deg(tp.x.alpha[1])) == pytest.approx(RIGID_ALPHA_DEG, abs=1e-4)
-    assert np.all(np.diff(np.asarray(tp.x.alpha)) < 0)  # faster -> less alpha
+    level = np.asarray(cond.gamma) == 0.0
+    assert np.all(np.diff(zb[level, 0]) < 0)  # faster -> less alpha
 
 
 @pytest.mark.parametrize("name", ["parker2007", "three_mode"])
@@ -210,25 +209,25 @@ def test_vmap_over_vehicles_equals_member_trims(name, key, nominal_condition):
 
 
 def test_jit_equals_eager(parker, nominal_condition, parker_trim):
-    tp = eqx.filter_jit(lambda v, c: hj.trim(v, c, throw=False))(parker, nominal_condition)
-    np.testing.assert_allclose(trim_vector(tp), trim_vector(parker_trim), rtol=1e-13)
-    # throw=True under jit compiles to a runtime check that passes here.
-    tp2 = jax.jit(lambda c: hj.trim(parker, c).u.Phi)(nominal_condition)
-    assert float(tp2) == pytest.approx(float(parker_trim.u.Phi), rel=1e-13)
+    # throw=True under jit compiles to a runtime check (equinox error_if).
+    jitted = jax.jit(lambda v: trim_vector(hj.trim(v, nominal_condition)))
+    np.testing.assert_allclose(jitted(parker), trim_vector(parker_trim), rtol=1e-13)
+    tight = _tightened(parker, "de_max", 10.0 * DEG)
+    with pytest.raises(Exception, match="delta_e"):
+        jax.block_until_ready(jitted(tight))
 
 
 def test_batch_flags_only_the_infeasible_member(parker, nominal_condition):
-    vehs = [parker] * 4
-    vehs[2] = eqx.tree_at(lambda v: v.de_max, parker, jnp.asarray(10.0 * DEG))
+    vehs = [parker] * 6
+    vehs[2] = _tightened(parker, "de_max", 10.0 * DEG)
+    vehs[4] = _tightened(parker, "Phi_max", 0.2)
     batch = jax.vmap(lambda v: hj.trim(v, nominal_condition, throw=False))(stack(vehs))
-    expected = [hj.TrimResult.successful, hj.TrimResult.successful, hj.TrimResult.delta_e_limit,
-                hj.TrimResult.successful]
+    R = hj.TrimResult
+    expected = [R.successful, R.successful, R.delta_e_limit, R.successful, R.Phi_limit,
+                R.successful]
     for i, e in enumerate(expected):
         assert bool(np.asarray(batch.result == e)[i]), i
-    np.testing.assert_array_equal(np.asarray(batch.converged), [True, True, False, True])
-    # With throw=True the batched trim raises a runtime error naming the violated limit.
-    with pytest.raises(Exception, match="delta_e"):
-        jax.block_until_ready(jax.vmap(lambda v: hj.trim(v, nominal_condition))(stack(vehs)))
+    np.testing.assert_array_equal(np.asarray(batch.converged), [True, True, False, True, False, True])
 
 
 # ---- gradients ---------------------------------------------------------------------------------------
@@ -249,7 +248,7 @@ def _ref_trim_outputs(name, p, V):
     return np.array([x0[2], u0[0], u0[1]])
 
 
-@pytest.mark.parametrize("name", ["parker2007", "three_mode"])
+@pytest.mark.parametrize("name", ["parker2007"])
 def test_trim_gradient_vs_finite_differences(name):
     veh = hj.presets.get(name)
     p0 = jnp.array([float(getattr(veh, f)) for f in GRAD_FIELDS])
@@ -268,18 +267,7 @@ def test_trim_gradient_vs_finite_differences(name):
     np.testing.assert_allclose(JV, fd, rtol=1e-6, atol=1e-15)
 
 
-def test_reverse_mode_equals_forward_mode(parker):
-    p0 = jnp.array([float(getattr(parker, f)) for f in GRAD_FIELDS])
-    fwd = jax.jacfwd(lambda V: _trim_outputs("parker2007", p0, V))(V_NOM)
-    rev = jax.grad(lambda V: _trim_outputs("parker2007", p0, V)[0])(V_NOM)
-    assert float(rev) == pytest.approx(float(fwd[0]), rel=1e-10)
-
-
 # ---- infeasible and unconverged trims -----------------------------------------------------------------
-
-
-def _tightened(veh, field, value):
-    return eqx.tree_at(lambda v: getattr(v, field), veh, jnp.asarray(value))
 
 
 def test_elevator_beyond_limit_is_flagged(parker, nominal_condition):

@@ -1,6 +1,7 @@
 """Controllers: the interface (:class:`Controller`) and the seed papers' families."""
 
 from .base import Controller as Controller
+from .base import OpenLoop as OpenLoop
 from .base import measure as measure
 from .feedback_linearization import FeedbackLinearization as FeedbackLinearization
 from .feedback_linearization import FLState as FLState

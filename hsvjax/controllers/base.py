@@ -20,7 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._dynamics import State
+from .._dynamics import Inputs, State
 
 ALL_MEASUREMENTS = ("h", "V", "alpha", "theta", "Q", "eta", "eta_dot", "Phi", "Phi_dot",
                     "delta_e", "delta_c")
@@ -58,3 +58,23 @@ def measure(controller: Controller, x: State) -> State:
         raise ValueError(f"Controller measures {missing}, which this plant does not have "
                          "(actuator states exist only when the scenario includes actuators).")
     return State(**{n: (getattr(x, n) if n in names else None) for n in ALL_MEASUREMENTS})
+
+
+class OpenLoop(Controller):
+    """Open loop: the trim inputs plus an optional offset ``offset(t) -> (dPhi, ddelta_e)``
+    (a pure function of time, e.g. a doublet built from :mod:`hsvjax.references`). The trim
+    inputs are carried as a constant controller state, so the same controller works for any
+    vehicle or flight condition."""
+
+    offset: object = None
+
+    @property
+    def measures(self):
+        return ()
+
+    def init(self, tp, ref0):
+        return jnp.stack([tp.u.Phi, tp.u.delta_e])
+
+    def step(self, t, y, xc, r):
+        u = xc if self.offset is None else xc + jnp.asarray(self.offset(t))
+        return Inputs(Phi=u[0], delta_e=u[1]), jnp.zeros_like(xc)

@@ -7,7 +7,8 @@ Inner loop on the control-oriented model (COM, :mod:`hsvjax._com`) with *nominal
 
 The Lie derivatives come from nested forward-mode automatic differentiation of the COM vector
 field (no hand algebra; Taylor-mode jet for the higher derivatives). The outer loop is one LQR per output chain on
-``(e, e', e'', int e)`` (or ``(e, e', e'')`` without integral action):
+``(e, e', e'', int e)`` (or ``(e, e', e'')`` without integral action, stored with a zero
+integral gain):
 
     u_V = V_ref''' - K_V [V - V_ref, L_f V - V_ref', L_f^2 V - V_ref'', int (V - V_ref)]
 
@@ -82,32 +83,31 @@ def lie_derivatives(veh_com: Vehicle, xc, h):
 
 
 class FeedbackLinearization(Controller):
-    """Seed 000's controller. Build it with :meth:`from_seed`; gains ``K_V``, ``K_gamma`` are
-    arrays (4 entries with integral action, 3 without) and ``omega_ref`` the reference-model
-    pole (rad/s), so all three can be vmapped or differentiated."""
+    """Seed 000's controller. Build it with :meth:`from_seed`. ``K_V``, ``K_gamma`` are the
+    outer-loop gains on ``(e, e', e'', int e)`` (4 entries; a zero last entry means no integral
+    action — the controller then has the same structure and compiled code) and ``omega_ref`` the
+    reference-model pole (rad/s), all arrays, so they can be vmapped or differentiated."""
 
     design: Vehicle
     K_V: jax.Array
     K_gamma: jax.Array
     omega_ref: jax.Array
-    integral: bool = eqx.field(static=True, default=True)
 
     @classmethod
     def from_seed(cls, veh: Vehicle, *, integral: bool = True, omega_ref: float = 1.0,
                   Q_V=(10.0, 1.0, 1.0, 1.0), R_V=1.0, Q_gamma=(1.0, 1.0, 1.0, 1.0), R_gamma=0.1):
         """Seed 000's design on the nominal vehicle ``veh`` (its k_ec gangs the canard). Without
-        integral action the first three weights of each chain are used."""
-        k = 4 if integral else 3
-        return cls(design=com_vehicle(veh), K_V=chain_lqr(Q_V[:k], R_V, integral),
-                   K_gamma=chain_lqr(Q_gamma[:k], R_gamma, integral),
-                   omega_ref=jnp.asarray(omega_ref, dtype=float), integral=integral)
+        integral action the LQR is designed on (e, e', e'') with the first three weights."""
+        return cls.from_weights(veh, Q_V, R_V, Q_gamma, R_gamma, integral=integral, omega_ref=omega_ref)
 
     @classmethod
     def from_weights(cls, veh: Vehicle, Q_V, R_V, Q_gamma, R_gamma, *, integral=True, omega_ref=1.0):
         """Same, with LQR weights as arrays (differentiable through the Riccati solver)."""
-        return cls(design=com_vehicle(veh), K_V=chain_lqr(Q_V, R_V, integral),
-                   K_gamma=chain_lqr(Q_gamma, R_gamma, integral),
-                   omega_ref=jnp.asarray(omega_ref, dtype=float), integral=integral)
+        k = 4 if integral else 3
+        pad = lambda K: K if integral else jnp.concatenate([K, jnp.zeros(1)])
+        return cls(design=com_vehicle(veh), K_V=pad(chain_lqr(jnp.asarray(Q_V)[:k], R_V, integral)),
+                   K_gamma=pad(chain_lqr(jnp.asarray(Q_gamma)[:k], R_gamma, integral)),
+                   omega_ref=jnp.asarray(omega_ref, dtype=float))
 
     @property
     def measures(self):
@@ -128,11 +128,8 @@ class FeedbackLinearization(Controller):
         dg = model.derivative(xc.ref_gamma, r.gamma)
         xcom = jnp.stack([y.V, y.alpha, y.theta, y.Q, y.Phi, y.Phi_dot])
         Lf, Adec = lie_derivatives(self.design, xcom, y.h)
-        eV = Lf[0, :3] - xc.ref_V
-        eg = Lf[1, :3] - xc.ref_gamma
-        if self.integral:
-            eV = jnp.concatenate([eV, xc.int_V[None]])
-            eg = jnp.concatenate([eg, xc.int_gamma[None]])
+        eV = jnp.concatenate([Lf[0, :3] - xc.ref_V, xc.int_V[None]])
+        eg = jnp.concatenate([Lf[1, :3] - xc.ref_gamma, xc.int_gamma[None]])
         u_V = dV[2] - jnp.dot(self.K_V, eV)
         u_g = dg[2] - jnp.dot(self.K_gamma, eg)
         cmd = jnp.linalg.solve(Adec, jnp.stack([u_V - Lf[0, 3], u_g - Lf[1, 3]]))

@@ -1,0 +1,547 @@
+"""Closed-loop ensemble throughput: S1 (seed 000's climb) under C1 for an uncertainty ensemble, one
+compiled ``hj.simulate_ensemble`` call against the same closed loop in numpy + scipy.
+
+The ensemble is the parker2007 vehicle with six independent U(0.95, 1.05) factors drawn from an
+explicit PRNG key (``--seed``): one on ``m``, one on ``Iyy``, and one per coefficient group — every
+lift coefficient ``CL_*``, every drag coefficient ``CD_*``, every moment coefficient ``CM_*`` and the
+eight thrust coefficients ``beta`` (each group scaled by its one factor). The controller is C1
+(``FeedbackLinearization.from_seed`` on the *nominal* vehicle, seed 000's weights); the scenario is
+``parker_climb`` (400 s, hard saturation, actuators on).
+
+* JAX: ``jax.jit`` of ``hj.simulate_ensemble`` over all ``--n`` members, ``--batch-size`` at a time.
+  Tracing + lowering + compilation (ahead of time, ``.lower().compile()``) is timed separately from
+  the run, and the run blocks on the output (``jax.block_until_ready``). No persistent
+  compilation cache is used, so the compile time is a cold one.
+* numpy/scipy: the same closed loop written in numpy — the plant is the independent transcription
+  ``tests/reference_model.py`` (with the commands clipped to the vehicle's limits, as the library's
+  hard saturation does), the C1 inner loop uses Lie derivatives of the COM (MODEL.md §6) derived
+  *symbolically* here with sympy and lambdified (``L_f V .. L_f^3 V``, ``L_f gamma .. L_f^3 gamma``
+  and the decoupling matrix), the reference model and the climb profile are re-written in numpy.
+  It is integrated member by member with ``scipy.integrate.solve_ivp`` (RK45 = Dormand-Prince 5(4),
+  the seed's integrator) for the first ``--n-scipy`` members. hj.simulate integrates the state
+  divided by per-state scales with rtol = atol = 1e-7 on the scaled state, which is the same as
+  rtol = 1e-7 and a per-component atol = 1e-7 * scale on the unscaled state (both solvers use the
+  RMS norm of err / (atol + rtol |y|)); the scales are taken from the library so the two agree.
+  Same max step (0.1 s) and first step (0.01 s). The scipy loop has no departure event (the JAX runs
+  carry one), which only favours scipy. The comparison is per simulation.
+
+Before timing, the symbolic Lie derivatives are checked against the library's
+(``hsvjax.controllers.feedback_linearization.lie_derivatives``, nested Taylor-mode AD) at one state
+away from trim, to 1e-9 relative; and the scipy trajectories are compared with the JAX ones of the
+same members.
+
+Gradient: one reverse-mode gradient (``jax.value_and_grad``, diffrax's default
+``RecursiveCheckpointAdjoint``) of the ensemble-mean cost
+
+    J = mean over members of  integral_0^T [ ((V - V_m) / V_m)^2 + ((gamma - gamma_m) / 1 deg)^2 ] dt
+
+(V_m, gamma_m: C1's reference-model outputs, i.e. the filtered commands the loop tracks; trapezoid
+rule on the saved 1 s grid) with respect to the gains ``(ctrl.K_V, ctrl.K_gamma)``, with
+``saturation="smooth"``, on the first ``--n-grad`` members; its run time is divided by the run time
+of the forward evaluation of the same J (same members, same saturation). Both compile times are
+printed too.
+
+Peak memory is ``resource.getrusage(RUSAGE_SELF).ru_maxrss``: the process-wide high-water mark
+(JAX buffers, XLA compilation, sympy, scipy all count), printed after each phase.
+
+Run from the repository root::
+
+    python benchmarks/ensemble_throughput.py --quick          # n = 16, 40 s of S1: a smoke run
+    python benchmarks/ensemble_throughput.py                  # n = 1024, scipy on 8, gradient on 64
+    python benchmarks/ensemble_throughput.py --n 256 --n-scipy 4 --n-grad 16 --batch-size 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import pathlib
+import platform
+import resource
+import sys
+import time
+import warnings
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import diffrax  # noqa: E402
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+import scipy.integrate  # noqa: E402
+import sympy as sp  # noqa: E402
+
+import hsvjax as hj  # noqa: E402
+from hsvjax._dynamics import STATE_SCALES  # noqa: E402  (the scales hj.simulate divides by)
+from hsvjax.controllers.feedback_linearization import lie_derivatives  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+import reference_model as rm  # noqa: E402  (independent numpy transcription of the plant)
+
+# ---- the ensemble -----------------------------------------------------------------------------
+
+GROUPS = {
+    "m": ("m",),
+    "Iyy": ("Iyy",),
+    "lift": tuple(f.name for f in hj.FIELDS if f.name.startswith("CL_")),
+    "drag": tuple(f.name for f in hj.FIELDS if f.name.startswith("CD_")),
+    "moment": tuple(f.name for f in hj.FIELDS if f.name.startswith("CM_")),
+    "thrust": ("beta",),
+}
+REL = 0.05
+
+# Targets printed beside the measurements.
+TARGET_SPEEDUP = 100.0
+TARGET_GRAD_RATIO = 5.0
+TARGET_COMPILE_S = 30.0
+
+RTOL = ATOL = 1e-7  # hj.simulate's defaults (on the scaled state)
+GAMMA_NORM = math.radians(1.0)  # gamma error normalisation of the cost (rad)
+
+
+def perturb(veh: hj.Vehicle, key) -> hj.Vehicle:
+    """One factor U(1 - REL, 1 + REL) per group of GROUPS, applied to every field of the group."""
+    factors = 1.0 + REL * jax.random.uniform(key, (len(GROUPS),), minval=-1.0, maxval=1.0)
+    names = [n for group in GROUPS.values() for n in group]
+    scale = {n: factors[i] for i, group in enumerate(GROUPS.values()) for n in group}
+    return eqx.tree_at(lambda v: [getattr(v, n) for n in names], veh,
+                       [getattr(veh, n) * scale[n] for n in names])
+
+
+def ensemble(veh: hj.Vehicle, seed: int, n: int) -> hj.Vehicle:
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.block_until_ready(jax.vmap(lambda k: perturb(veh, k))(keys))
+
+
+def member(batch: hj.Vehicle, i: int) -> hj.Vehicle:
+    return jax.tree_util.tree_map(lambda a: a[i], batch)
+
+
+def shortened(scenario, duration: float):
+    """The scenario over ``duration`` seconds, saved every second.
+
+    ``Scenario.with_duration`` is the intended API; in this checkout it raises ``TypeError``
+    (duration and n_save are static fields, not leaves, so ``eqx.tree_at`` refuses them), so
+    fall back to ``dataclasses.replace``."""
+    n_save = int(round(duration)) + 1
+    try:
+        return scenario.with_duration(duration, n_save)
+    except TypeError:
+        return dataclasses.replace(scenario, duration=float(duration), n_save=n_save)
+
+
+# ---- C1's Lie derivatives, symbolically (sympy) -------------------------------------------------
+
+def com_lie_functions(nv: rm.NumpyVehicle):
+    """Lambdified Lie derivatives of the COM (MODEL.md §6) of the numpy vehicle ``nv``.
+
+    Returns ``(fn, t_sympy, t_lambdify)``; ``fn(V, alpha, theta, Q, Phi, Phi_dot, h)`` returns the
+    tuple ``(LfV, Lf2V, Lf3V, Lfg, Lf2g, Lf3g, A11, A12, A21, A22)`` (A: rows V, gamma; columns
+    Phi_c, delta_e), scalar floats (``math`` module)."""
+    t0 = time.perf_counter()
+    V, al, th, Q, P, Pd, h, de, Pc = sp.symbols("V alpha theta Q Phi Phi_dot h delta_e Phi_c", real=True)
+    c = {k: sp.Float(getattr(nv, k), 17) for k in (
+        "m", "Iyy", "S", "cbar", "zT", "g", "rho0", "h0", "hs", "CL_alpha", "CL_0", "CD_alpha2",
+        "CD_alpha", "CD_0", "CM_alpha2", "CM_alpha", "CM_0", "CM_de", "CM_dc", "k_ec", "qbar_ref",
+        "Phi_omega", "Phi_zeta")}
+    b = [sp.Float(x, 17) for x in nv.beta]
+    # COM: elevator lift and drag removed, canard folded into the elevator moment, no modes.
+    ce = c["CM_de"] + c["k_ec"] * c["CM_dc"]
+    qbar = sp.Rational(1, 2) * c["rho0"] * sp.exp(-(h - c["h0"]) / c["hs"]) * V**2
+    CL = c["CL_alpha"] * al + c["CL_0"]
+    CD = c["CD_alpha2"] * al**2 + c["CD_alpha"] * al + c["CD_0"]
+    CM = c["CM_alpha2"] * al**2 + c["CM_alpha"] * al + c["CM_0"] + ce * de
+    T = (qbar / c["qbar_ref"]) * ((b[0] * P + b[1]) * al**3 + (b[2] * P + b[3]) * al**2
+                                  + (b[4] * P + b[5]) * al + (b[6] * P + b[7]))
+    L, D = qbar * c["S"] * CL, qbar * c["S"] * CD
+    M = c["zT"] * T + qbar * c["S"] * c["cbar"] * CM
+    gam = th - al
+    w, z = c["Phi_omega"], c["Phi_zeta"]
+    F = sp.Matrix([
+        (T * sp.cos(al) - D) / c["m"] - c["g"] * sp.sin(gam),
+        -(L + T * sp.sin(al)) / (c["m"] * V) + Q + (c["g"] / V) * sp.cos(gam),
+        Q,
+        M / c["Iyy"],
+        Pd,
+        -2 * z * w * Pd - w**2 * P + w**2 * Pc,
+    ])
+    xs = sp.Matrix([V, al, th, Q, P, Pd])
+    f = F.subs({de: 0, Pc: 0})
+    g = F.jacobian(sp.Matrix([Pc, de]))  # (6, 2), affine inputs: no delta_e / Phi_c left in it
+
+    def lie(expr):
+        return (sp.Matrix([expr]).jacobian(xs) * f)[0, 0]
+
+    out = []
+    for y in (V, gam):
+        L1 = lie(y)
+        L2 = lie(L1)
+        L3 = lie(L2)
+        grad2 = sp.Matrix([L2]).jacobian(xs)
+        out.append((L1, L2, L3, (grad2 * g[:, 0])[0, 0], (grad2 * g[:, 1])[0, 0]))
+    exprs = [out[0][0], out[0][1], out[0][2], out[1][0], out[1][1], out[1][2],
+             out[0][3], out[0][4], out[1][3], out[1][4]]
+    t1 = time.perf_counter()
+    fn = sp.lambdify((V, al, th, Q, P, Pd, h), exprs, modules="math", cse=True)
+    t2 = time.perf_counter()
+    return fn, t1 - t0, t2 - t1
+
+
+def check_lie(fn, ctrl, nv):
+    """Symbolic vs AD Lie derivatives at a state away from trim: max relative difference."""
+    xs = (7850.0, 0.031, 0.036, 0.012, 0.31, 0.4)  # V, alpha, theta, Q, Phi, Phi_dot
+    h = 86_500.0
+    Lf, A = lie_derivatives(ctrl.design, jnp.array(xs), jnp.asarray(h))
+    Lf, A = np.asarray(Lf), np.asarray(A)
+    jax_vals = np.array([Lf[0, 1], Lf[0, 2], Lf[0, 3], Lf[1, 1], Lf[1, 2], Lf[1, 3],
+                         A[0, 0], A[0, 1], A[1, 0], A[1, 1]])
+    sym_vals = np.array(fn(*xs, h))
+    rel = np.abs(sym_vals - jax_vals) / np.abs(jax_vals)
+    names = ("L_f V", "L_f^2 V", "L_f^3 V", "L_f gamma", "L_f^2 gamma", "L_f^3 gamma",
+             "L_Phic L_f^2 V", "L_de L_f^2 V", "L_Phic L_f^2 gamma", "L_de L_f^2 gamma")
+    return xs, h, names, sym_vals, jax_vals, rel
+
+
+# ---- the closed loop in numpy -------------------------------------------------------------------
+
+# 1976 atmosphere temperature table on geopotential altitude (from the numpy transcription's layers).
+_LAYER_H = np.array([base for base, _ in rm._STD_LAYERS] + [rm._STD_TOP])
+_LAYER_T = np.concatenate([[288.15], 288.15 + np.cumsum(
+    np.array([lapse for _, lapse in rm._STD_LAYERS]) * np.diff(_LAYER_H))])
+
+
+def speed_of_sound(h_ft: float) -> float:
+    z = h_ft * rm.FT
+    hp = rm.R_EARTH * z / (rm.R_EARTH + z)
+    return math.sqrt(rm.GAMMA_AIR * rm.R_AIR * float(np.interp(hp, _LAYER_H, _LAYER_T))) / rm.FT
+
+
+class NumpyClimb:
+    """S1's climb commands (SCENARIOS.md S1, the numbers of the scenario's ClimbProfile)."""
+
+    def __init__(self, prof):
+        get = lambda k: float(np.asarray(getattr(prof, k)))
+        self.h0, self.qbar, self.mach = get("h0"), get("qbar"), get("mach_hold")
+        self.r1, self.r2, self.r3 = (float(r) for r in np.asarray(prof.rates))
+        self.tm, self.tl, self.w = get("t_mach"), get("t_level"), get("width")
+        self.rho0, self.hr, self.hs = get("rho0"), get("h_rho0"), get("hs")
+
+    def _s(self, t, tc):
+        return 0.5 * (1.0 + math.tanh(2.0 * (t - tc) / self.w))
+
+    def _int_s(self, t, tc):  # integral of _s from -inf: 0.5 s + (w/4) log(2 cosh(2 s / w))
+        s = t - tc
+        x = 2.0 * s / self.w
+        return 0.5 * s + 0.25 * self.w * float(np.logaddexp(x, -x))
+
+    def __call__(self, t):
+        hdot = (self.r1 + (self.r2 - self.r1) * self._s(t, self.tm)
+                + (self.r3 - self.r2) * self._s(t, self.tl))
+        h = (self.h0 + self.r1 * t
+             + (self.r2 - self.r1) * (self._int_s(t, self.tm) - self._int_s(0.0, self.tm))
+             + (self.r3 - self.r2) * (self._int_s(t, self.tl) - self._int_s(0.0, self.tl)))
+        v_q = math.sqrt(2.0 * self.qbar / (self.rho0 * math.exp(-(h - self.hr) / self.hs)))
+        wm = self._s(t, self.tm)
+        V = (1.0 - wm) * v_q + wm * self.mach * speed_of_sound(h)
+        return V, math.asin(hdot / V)
+
+
+def numpy_closed_loop(nv: rm.NumpyVehicle, lie_fn, K_V, K_g, omega_ref, climb, limits):
+    """``rhs(t, y)`` of plant (12 states, tests/reference_model.py order) + C1 (8 states: reference
+    models of V and gamma, 3 each, then the two error integrals)."""
+    K_V = [float(k) for k in K_V]
+    K_g = [float(k) for k in K_g]
+    w = float(omega_ref)
+    w3, w2_3, w_3 = w**3, 3.0 * w**2, 3.0 * w
+    Phi_lo, Phi_hi, de_lo, de_hi = limits
+    f_plant = nv.f
+
+    def rhs(t, y):
+        h, V, al, th, Q = y[0], y[1], y[2], y[3], y[4]
+        P, Pd = y[9], y[10]
+        rV0, rV1, rV2, rg0, rg1, rg2, iV, ig = y[12:20]
+        Vr, gr = climb(t)
+        dV2 = w3 * (Vr - rV0) - w2_3 * rV1 - w_3 * rV2
+        dg2 = w3 * (gr - rg0) - w2_3 * rg1 - w_3 * rg2
+        LV1, LV2, LV3, Lg1, Lg2, Lg3, a11, a12, a21, a22 = lie_fn(V, al, th, Q, P, Pd, h)
+        gam = th - al
+        uV = dV2 - (K_V[0] * (V - rV0) + K_V[1] * (LV1 - rV1) + K_V[2] * (LV2 - rV2) + K_V[3] * iV)
+        ug = dg2 - (K_g[0] * (gam - rg0) + K_g[1] * (Lg1 - rg1) + K_g[2] * (Lg2 - rg2) + K_g[3] * ig)
+        vV, vg = uV - LV3, ug - Lg3
+        det = a11 * a22 - a12 * a21
+        Phi_c = (a22 * vV - a12 * vg) / det
+        de_c = (a11 * vg - a21 * vV) / det
+        Phi_c = min(max(Phi_c, Phi_lo), Phi_hi)  # hard saturation of the commands (MODEL.md §7)
+        de_c = min(max(de_c, de_lo), de_hi)
+        xd = f_plant(y[:12], np.array([Phi_c, de_c]), actuators=True)
+        return np.concatenate([xd, [rV1, rV2, dV2, rg1, rg2, dg2, V - rV0, gam - rg0]])
+
+    return rhs
+
+
+def numpy_initial_state(nv: rm.NumpyVehicle, h0: float, qbar: float):
+    """Trim (numpy/scipy) at h0, qbar in level flight, actuators at rest, controller at rest."""
+    V0 = math.sqrt(2.0 * qbar / rm.density(h0, nv.rho0, nv.h0, nv.hs))
+    x0, u0 = nv.trim(h=h0, V=V0)
+    x = nv.with_actuators(x0, u0)
+    gam0 = x[3] - x[2]
+    return np.concatenate([x, [V0, 0.0, 0.0, gam0, 0.0, 0.0, 0.0, 0.0]])
+
+
+# ---- JAX programs -------------------------------------------------------------------------------
+
+def tracking_cost(res: hj.Simulation):
+    """Per-member integral of the squared normalised tracking error (trapezoid on the save grid);
+    samples after a member's end are masked out."""
+    eV = (res.x.V - res.xc.ref_V[..., 0]) / res.xc.ref_V[..., 0]
+    eg = (res.gamma - res.xc.ref_gamma[..., 0]) / GAMMA_NORM
+    e2 = jnp.where(res.valid, eV**2 + eg**2, 0.0)
+    dt = jnp.diff(res.ts, axis=-1)
+    return jnp.sum(0.5 * (e2[..., 1:] + e2[..., :-1]) * dt, axis=-1)
+
+
+def aot(fn, *args):
+    """Ahead-of-time trace+lower and compile: returns (compiled, t_lower, t_compile)."""
+    t0 = time.perf_counter()
+    lowered = fn.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    return compiled, t1 - t0, t2 - t1
+
+
+def timed(compiled, *args):
+    """Run a compiled program, blocking on its output: (out, wall s, process CPU s)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def maxrss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def mark(ok: bool) -> str:
+    return "meets target" if ok else "MISSES target"
+
+
+def load() -> str:
+    return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=None, help="ensemble size of the JAX run (default 1024; --quick 16)")
+    parser.add_argument("--n-scipy", type=int, default=None,
+                        help="members integrated by the scipy loop, the first of the ensemble (default 8; --quick 2)")
+    parser.add_argument("--n-grad", type=int, default=None,
+                        help="members of the gradient ensemble, the first of the ensemble (default 64; --quick 4)")
+    parser.add_argument("--batch-size", type=int, default=64, help="simulate_ensemble's batch_size (default 64)")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the ensemble (default 0)")
+    parser.add_argument("--duration", type=float, default=None, help="scenario duration, s (default 400; --quick 40)")
+    parser.add_argument("--quick", action="store_true", help="smoke run: n = 16, 40 s of S1")
+    parser.add_argument("--no-grad", action="store_true", help="skip the gradient part")
+    parser.add_argument("--checkpoints", type=int, default=None,
+                        help="checkpoints of diffrax.RecursiveCheckpointAdjoint for the gradient "
+                             "(default: the library's adjoint, O(sqrt(max_steps)) checkpoints)")
+    args = parser.parse_args(argv)
+    q = args.quick
+    n = args.n or (16 if q else 1024)
+    n_scipy = args.n_scipy if args.n_scipy is not None else (2 if q else 8)
+    n_grad = args.n_grad if args.n_grad is not None else (4 if q else 64)
+    duration = args.duration or (40.0 if q else 400.0)
+    n_scipy, n_grad = min(n_scipy, n), min(n_grad, n)
+    bs = args.batch_size
+
+    dev = jax.devices()[0]
+    print(f"hsvjax {hj.__version__}, jax {jax.__version__}, diffrax/equinox on {dev.platform} "
+          f"({dev.device_kind}), numpy {np.__version__}, scipy {scipy.__version__}, sympy {sp.__version__}; "
+          f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; {load()}")
+    print(f"S1 parker_climb, {duration:g} s, C1 (seed 000 weights), hard saturation; ensemble n = {n}, "
+          f"seed = {args.seed}: +-{100 * REL:g} % uniform, one factor each on "
+          + ", ".join(f"{k} ({'/'.join(v)})" if len(v) > 1 else f"{k}" for k, v in GROUPS.items()))
+    print(f"solvers: JAX Tsit5 (diffrax, PID), scipy RK45; rtol = {RTOL:g}, atol = {ATOL:g} x per-state "
+          "scale, max step 0.1 s, first step 0.01 s")
+
+    base = hj.presets.parker2007()
+    scenario = hj.scenarios.get("parker_climb")
+    if duration != scenario.duration:
+        scenario = shortened(scenario, duration)
+    ctrl = hj.controllers.FeedbackLinearization.from_seed(base)
+    batch = ensemble(base, args.seed, n)
+
+    # ---- sympy Lie derivatives and their check --------------------------------------------------
+    nv_nominal = rm.NumpyVehicle.from_preset("parker2007")
+    lie_fn, t_sym, t_lam = com_lie_functions(nv_nominal)
+    xs, h_chk, names, sym_vals, jax_vals, rel = check_lie(lie_fn, ctrl, nv_nominal)
+    print(f"\nCOM Lie derivatives by sympy: derivation {t_sym:.1f} s, lambdify (cse) {t_lam:.1f} s")
+    print(f"  check against hsvjax lie_derivatives (Taylor-mode AD) at V = {xs[0]:g}, alpha = {xs[1]:g}, "
+          f"theta = {xs[2]:g}, Q = {xs[3]:g}, Phi = {xs[4]:g}, Phi_dot = {xs[5]:g}, h = {h_chk:g}:")
+    for nm, s_, j_, r_ in zip(names, sym_vals, jax_vals, rel):
+        print(f"    {nm:20s} sympy {s_: .15e}  jax {j_: .15e}  rel {r_:.1e}")
+    ok_lie = bool(np.max(rel) <= 1e-9)
+    print(f"  max relative difference {np.max(rel):.2e} (required <= 1e-9: {'PASS' if ok_lie else 'FAIL'})")
+
+    # ---- numpy reference generator check --------------------------------------------------------
+    climb = NumpyClimb(scenario.reference)
+    tchk = np.linspace(0.0, 400.0, 81)
+    refs = hj.references.sample(scenario.reference, tchk)
+    dV = max(abs(climb(t)[0] - float(v)) / float(v) for t, v in zip(tchk, refs.V))
+    dg = max(abs(climb(t)[1] - float(g)) for t, g in zip(tchk, refs.gamma))
+    print(f"  numpy climb commands vs the scenario's: max rel V {dV:.1e}, max |gamma| {dg:.1e} rad")
+
+    # ---- JAX ensemble ---------------------------------------------------------------------------
+    fwd = jax.jit(lambda v, c, s: hj.simulate_ensemble(v, c, s, batch_size=bs))
+    print(f"\nJAX  hj.simulate_ensemble, n = {n}, batch_size = {bs}")
+    compiled, t_low, t_comp = aot(fwd, batch, ctrl, scenario)
+    print(f"  trace+lower {t_low:6.1f} s, compile {t_comp:6.1f} s, together {t_low + t_comp:6.1f} s "
+          f"(target <= {TARGET_COMPILE_S:g} s: {mark(t_low + t_comp <= TARGET_COMPILE_S)})")
+    res, t_run, c_run = timed(compiled, batch, ctrl, scenario)
+    ok = np.asarray(res.ok)
+    steps = np.asarray(res.num_steps)
+    sps_jax = n / t_run
+    print(f"  run {t_run:8.2f} s = {t_run / n:.4f} s per simulation = {sps_jax:8.3f} simulations/s "
+          f"(process CPU time {c_run:.2f} s; {load()})")
+    print(f"  successful {ok.sum()} of {n}; solver steps per member min/median/max "
+          f"{steps.min()}/{int(np.median(steps))}/{steps.max()}")
+    ts = np.asarray(res.ts[0])
+    after = ts >= 20.0
+    V, Vm = np.asarray(res.x.V), np.asarray(res.xc.ref_V[..., 0])
+    g, gm = np.asarray(res.gamma), np.asarray(res.xc.ref_gamma[..., 0])
+    if ok.any():
+        eV = np.nanmax(np.abs(V - Vm)[ok][:, after] / V[ok][:, after]) if after.any() else np.nan
+        eg = np.degrees(np.nanmax(np.abs(g - gm)[ok][:, after])) if after.any() else np.nan
+        de = np.degrees(np.asarray(res.u.delta_e)[ok])
+        print(f"  tracking over the successful members after 20 s: max |V - V_m|/V = {100 * eV:.4f} %, "
+              f"max |gamma - gamma_m| = {eg:.4f} deg; delta_e in [{np.nanmin(de):.2f}, {np.nanmax(de):.2f}] deg")
+    print(f"  peak RSS so far (process-wide): {maxrss_mib():.0f} MiB")
+
+    # ---- scipy loop -----------------------------------------------------------------------------
+    Phi_lo, Phi_hi = float(base.Phi_min), float(base.Phi_max)
+    de_lo, de_hi = float(base.de_min), float(base.de_max)
+    if scenario.limits:
+        lim = dict(scenario.limits)
+        Phi_lo, Phi_hi = lim.get("Phi_min", Phi_lo), lim.get("Phi_max", Phi_hi)
+        de_lo, de_hi = lim.get("de_min", de_lo), lim.get("de_max", de_hi)
+    # Per-state scales of hj.simulate (plant, then C1's controller state) -> per-component atol.
+    plant_names = rm.NumpyVehicle.state_names(nv_nominal, actuators=True)
+    sc_plant = [STATE_SCALES[k.rstrip("0123456789")] for k in plant_names]
+    xc_scale = ctrl.state_scale(None)
+    sc_ctrl = np.concatenate([np.ravel(np.asarray(a)) for a in jax.tree_util.tree_leaves(xc_scale)])
+    scale = np.concatenate([sc_plant, sc_ctrl])
+    h0, qbar0 = float(scenario.condition.h), float(scenario.condition.qbar)
+
+    print(f"\nscipy solve_ivp(RK45) member by member, first {n_scipy} members")
+    per, cpu, nfev, dmax_V, dmax_g, dmax_x0, ok_scipy = [], [], [], [], [], [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for i in range(n_scipy):
+            nv = rm.NumpyVehicle.from_hsvjax(member(batch, i))
+            rhs = numpy_closed_loop(nv, lie_fn, ctrl.K_V, ctrl.K_gamma, ctrl.omega_ref, climb,
+                                    (Phi_lo, Phi_hi, de_lo, de_hi))
+            y0 = numpy_initial_state(nv, h0, qbar0)
+            s, c0 = time.perf_counter(), time.process_time()
+            sol = scipy.integrate.solve_ivp(rhs, (0.0, duration), y0, method="RK45", t_eval=ts,
+                                            rtol=RTOL, atol=ATOL * scale, max_step=scenario.max_step,
+                                            first_step=0.01)
+            per.append(time.perf_counter() - s)
+            cpu.append(time.process_time() - c0)
+            nfev.append(sol.nfev)
+            ok_scipy.append(sol.status == 0)
+            # Agreement with the JAX run of the same member (initial trim and trajectory).
+            x0j = np.array([float(np.asarray(getattr(res.x, k))[i, 0]) for k in ("h", "V", "alpha", "theta", "Q")])
+            dmax_x0.append(np.max(np.abs(y0[:5] - x0j) / np.array(sc_plant[:5])))
+            m = min(sol.y.shape[1], len(ts))
+            dmax_V.append(np.nanmax(np.abs(sol.y[1, :m] - V[i, :m]) / V[i, :m]))
+            dmax_g.append(np.degrees(np.nanmax(np.abs((sol.y[3, :m] - sol.y[2, :m]) - g[i, :m]))))
+            print(f"  member {i}: {per[-1]:7.2f} s, {sol.nfev} RHS evaluations "
+                  f"({1e6 * per[-1] / sol.nfev:.0f} us each, solver included), status {sol.status}; "
+                  f"JAX {steps[i]} steps; |V - V_jax|/V <= {dmax_V[-1]:.1e}, "
+                  f"|gamma - gamma_jax| <= {dmax_g[-1]:.1e} deg")
+    t_sci = float(np.mean(per))
+    sps_sci = 1.0 / t_sci
+    print(f"  mean {t_sci:.2f} s per simulation = {sps_sci:.4f} simulations/s (process CPU "
+          f"{np.mean(cpu):.2f} s per simulation; {load()}); successful "
+          f"{sum(ok_scipy)} of {n_scipy}; trim vs JAX (scaled) <= {max(dmax_x0):.1e}")
+    # Where the numpy time goes, at the initial state of the last member.
+    reps = 2000
+    s = time.perf_counter()
+    for _ in range(reps):
+        nv.f(y0[:12], np.array([0.3, 0.2]), actuators=True)
+    t_plant = (time.perf_counter() - s) / reps
+    s = time.perf_counter()
+    for _ in range(reps):
+        lie_fn(*y0[[1, 2, 3, 4, 9, 10]], y0[0])
+    t_liefn = (time.perf_counter() - s) / reps
+    s = time.perf_counter()
+    for k in range(reps):
+        rhs(0.01 * k, y0)
+    t_rhs = (time.perf_counter() - s) / reps
+    print(f"  one numpy closed-loop RHS {1e6 * t_rhs:.0f} us (plant {1e6 * t_plant:.0f} us, "
+          f"lambdified Lie derivatives {1e6 * t_liefn:.0f} us)")
+    ratio = sps_jax / sps_sci
+    ratio_cpu = np.mean(cpu) / (c_run / n)
+    print(f"\nsimulations per second: JAX {sps_jax:.3f}, scipy {sps_sci:.4f}; ratio {ratio:.1f}x "
+          f"(target >= {TARGET_SPEEDUP:g}x: {mark(ratio >= TARGET_SPEEDUP)}); by process CPU time "
+          f"per simulation {ratio_cpu:.1f}x")
+    print(f"  peak RSS so far (process-wide): {maxrss_mib():.0f} MiB")
+
+    # ---- gradient of the ensemble-mean cost -----------------------------------------------------
+    if not args.no_grad:
+        gbatch = jax.tree_util.tree_map(lambda a: a[:n_grad], batch)
+        gbs = min(bs, n_grad)
+
+        def loss(gains, v, c, s):
+            c = eqx.tree_at(lambda cc: (cc.K_V, cc.K_gamma), c, gains)
+            r = hj.simulate_ensemble(v, c, s, batch_size=gbs, saturation="smooth", **adj)
+            return jnp.mean(tracking_cost(r)), r.ok
+
+        gains = (ctrl.K_V, ctrl.K_gamma)
+        adj = {} if args.checkpoints is None else dict(
+            adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=args.checkpoints))
+        print(f"\ngradient of J (mean of integral of squared normalised V, gamma errors) w.r.t. "
+              f"(K_V, K_gamma), saturation = 'smooth', n_grad = {n_grad}"
+              + (f" (smaller than n = {n})" if n_grad < n else "") + f", batch_size = {gbs}, adjoint "
+              + ("library default (RecursiveCheckpointAdjoint)" if args.checkpoints is None
+                 else f"RecursiveCheckpointAdjoint(checkpoints={args.checkpoints})"))
+        fcomp, fl, fc = aot(jax.jit(loss), gains, gbatch, ctrl, scenario)
+        (J, okg), t_f, c_f = timed(fcomp, gains, gbatch, ctrl, scenario)
+        print(f"  forward J:  trace+lower {fl:6.1f} s, compile {fc:6.1f} s; run {t_f:8.2f} s "
+              f"(CPU {c_f:.2f} s); "
+              f"J = {float(J):.6e}, successful {int(np.sum(okg))} of {n_grad}")
+        vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        gcomp, gl, gc = aot(vg, gains, gbatch, ctrl, scenario)
+        ((Jg, _), grads), t_g, c_g = timed(gcomp, gains, gbatch, ctrl, scenario)
+        ratio_g = t_g / t_f
+        print(f"  value_and_grad: trace+lower {gl:6.1f} s, compile {gc:6.1f} s "
+              f"(target <= {TARGET_COMPILE_S:g} s: {mark(gl + gc <= TARGET_COMPILE_S)}); run {t_g:8.2f} s "
+              f"(CPU {c_g:.2f} s; {load()})")
+        print(f"  J = {float(Jg):.6e}; dJ/dK_V = {np.array2string(np.asarray(grads[0]), precision=4)}, "
+              f"dJ/dK_gamma = {np.array2string(np.asarray(grads[1]), precision=4)}")
+        print(f"  gradient / forward run time: {ratio_g:.2f} (target <= {TARGET_GRAD_RATIO:g}: "
+              f"{mark(ratio_g <= TARGET_GRAD_RATIO)}); by process CPU time {c_g / c_f:.2f}; per member vs the hard-saturation forward ensemble: "
+              f"{(t_g / n_grad) / (t_run / n):.2f}")
+        print(f"  peak RSS so far (process-wide): {maxrss_mib():.0f} MiB")
+
+    print(f"\nsummary ({load()})")
+    print(f"  simulations/s: JAX {sps_jax:.3f} (n = {n}), scipy {sps_sci:.4f} (n = {n_scipy}); "
+          f"ratio {ratio:.1f}x (target >= {TARGET_SPEEDUP:g}x: {mark(ratio >= TARGET_SPEEDUP)}); "
+          f"by CPU time {ratio_cpu:.1f}x")
+    print(f"  compile (trace+lower+compile) of the forward ensemble {t_low + t_comp:.1f} s "
+          f"(target <= {TARGET_COMPILE_S:g} s: {mark(t_low + t_comp <= TARGET_COMPILE_S)})")
+    if not args.no_grad:
+        print(f"  gradient / forward: {ratio_g:.2f} on n_grad = {n_grad} (target <= {TARGET_GRAD_RATIO:g}: "
+              f"{mark(ratio_g <= TARGET_GRAD_RATIO)})")
+    print(f"  Lie-derivative check: max rel {np.max(rel):.1e} ({'PASS' if ok_lie else 'FAIL'})")
+    print(f"  peak RSS (ru_maxrss, whole process: JAX, XLA compiles, sympy, scipy): {maxrss_mib():.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
