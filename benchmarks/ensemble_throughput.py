@@ -343,7 +343,8 @@ def main(argv=None):
                         help="members integrated by the scipy loop, the first of the ensemble (default 8; --quick 2)")
     parser.add_argument("--n-grad", type=int, default=None,
                         help="members of the gradient ensemble, the first of the ensemble (default 64; --quick 4)")
-    parser.add_argument("--batch-size", type=int, default=64, help="simulate_ensemble's batch_size (default 64)")
+    parser.add_argument("--batch-size", type=int, default=256,
+                        help="simulate_ensemble's batch_size (default 256: vmapped chunks of 256 members)")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the ensemble (default 0)")
     parser.add_argument("--duration", type=float, default=None, help="scenario duration, s (default 400; --quick 40)")
     parser.add_argument("--quick", action="store_true", help="smoke run: n = 16, 40 s of S1")

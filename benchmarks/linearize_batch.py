@@ -35,7 +35,6 @@ import pathlib
 import platform
 import sys
 import time
-import warnings
 
 import jax
 
@@ -191,11 +190,9 @@ def main(argv=None):
     # ---- python-control loop on a subset ------------------------------------------------------
     members = [NumpyVehicle.from_hsvjax(jax.tree.map(lambda a: a[i], batch)) for i in range(args.n_loop)]
     results = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        with Timer() as t_loop:
-            for nv in members:
-                results.append(control_one(nv, control, args.fd_eps))
+    with Timer() as t_loop:
+        for nv in members:
+            results.append(control_one(nv, control, args.fd_eps))
     per_loop = t_loop.wall / args.n_loop
     print(f"\npython-control loop (build NonlinearIOSystem, find_operating_point, linearize, poles, "
           f"zeros) over the first {args.n_loop} vehicles only   (wall s / CPU s)")

@@ -15,6 +15,8 @@ from ._vehicle import Vehicle
 # Input names: the airframe inputs act directly; a "_c" suffix routes the channel through its
 # actuator (second-order for Phi, first-order lag for the surfaces), adding the actuator states.
 INPUT_NAMES = ("Phi", "delta_e", "delta_c", "Phi_c", "delta_e_c", "delta_c_c")
+_CHANNEL = dict(Phi="Phi", delta_e="delta_e", delta_c="delta_c", Phi_c="Phi", delta_e_c="delta_e",
+                delta_c_c="delta_c")
 _INPUT_SCALES = dict(Phi=0.1, delta_e=0.01, delta_c=0.01)
 _OUTPUT_SCALES = dict(V=100.0, gamma=0.01, h=1000.0, alpha=0.01, theta=0.01, Q=0.01, Mach=0.1,
                       qbar=100.0)
@@ -51,7 +53,7 @@ class Linearization(eqx.Module):
     def scales(self):
         """Typical magnitudes of states, inputs and outputs (for balancing the model)."""
         sx = jnp.array([_scale_of(n, STATE_SCALES) for n in self.state_names])
-        su = jnp.array([_scale_of(n.removesuffix("_c"), _INPUT_SCALES) for n in self.input_names])
+        su = jnp.array([_INPUT_SCALES[_CHANNEL[n]] for n in self.input_names])
         sy = jnp.array([_scale_of(n, {**STATE_SCALES, **_OUTPUT_SCALES}) for n in self.output_names])
         return sx, su, sy
 
@@ -68,7 +70,7 @@ def _parse_inputs(inputs):
     if bad or not inputs:
         raise ValueError(f"Unknown linearization input(s) {bad or inputs}; choose from {INPUT_NAMES}. "
                          "A '_c' suffix takes the channel through its actuator.")
-    base = [n.removesuffix("_c") for n in inputs]
+    base = [_CHANNEL[n] for n in inputs]
     if len(set(base)) != len(base):
         raise ValueError(f"Inputs {inputs} name the same channel twice.")
     cfg = dict(phi_actuator="Phi_c" in inputs, surface_actuators="delta_e_c" in inputs,

@@ -199,14 +199,11 @@ def _raise_if_failed(veh, tp):
               f"alpha = {deg(pick(tp.x.alpha)):.3f} deg, Phi = {pick(tp.u.Phi):.4f}, "
               f"delta_e = {deg(pick(tp.u.delta_e)):.3f} deg")
     limits = {
-        TrimResult.alpha_envelope: f"alpha range [{deg(float(np.min(veh.alpha_min))):.1f}, {deg(float(np.max(veh.alpha_max))):.1f}] deg",
-        TrimResult.Phi_limit: f"Phi range [{float(np.min(veh.Phi_min))}, {float(np.max(veh.Phi_max))}]",
-        TrimResult.delta_e_limit: f"delta_e range [{deg(float(np.min(veh.de_min))):.1f}, {deg(float(np.max(veh.de_max))):.1f}] deg",
+        int(TrimResult.alpha_envelope._value): f"alpha range [{deg(float(np.min(veh.alpha_min))):.1f}, {deg(float(np.max(veh.alpha_max))):.1f}] deg",
+        int(TrimResult.Phi_limit._value): f"Phi range [{float(np.min(veh.Phi_min))}, {float(np.max(veh.Phi_max))}]",
+        int(TrimResult.delta_e_limit._value): f"delta_e range [{deg(float(np.min(veh.de_min))):.1f}, {deg(float(np.max(veh.de_max))):.1f}] deg",
     }
-    extra = ""
-    for item, text in limits.items():
-        if int(item._value) == int(code):
-            extra = f" (limit: {text})"
+    extra = f" (limit: {limits[int(code)]})" if int(code) in limits else ""
     where = f" for member {idx} of the batch" if bad.ndim and bad.size > 1 else ""
     raise ValueError(
         f"Trim failed{where}: {msg}{extra}. Solution found: {detail}. Choose a flight condition "

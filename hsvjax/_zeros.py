@@ -12,11 +12,10 @@ When the system has infinite zeros of order > 1 (e.g. relative degree 3 through 
 those ``mu = 0`` form Jordan blocks; rounding splits them into spurious "finite" candidates of size
 ``eps^(-1/k)`` (about 1e5 for k = 3). Their location depends on the rounding and so on the shift,
 while a true finite zero does not: every candidate is therefore computed with **two different
-shifts** and kept only if the other shift reproduces it (relative distance below ``tol``), and if
-the Rosenbrock matrix is numerically rank deficient there (smallest singular value relative to
-the largest below ``rank_tol``). Non-square systems are first squared down with a fixed
+shifts** and kept only if the other shift reproduces it (relative distance below ``tol``). Non-square systems are first squared down with a fixed
 orthonormal combination of the extra outputs (or inputs); the square-down adds zeros of its own,
-which the rank test on the original pencil removes. The model is balanced by the typical
+which a rank test on the original pencil removes (smallest singular value of the Rosenbrock matrix
+relative to the largest below ``rank_tol``). The model is balanced by the typical
 magnitudes of its states, inputs and outputs first (zeros are invariant under that scaling).
 
 Returned zeros are differentiable (through ``jnp.linalg.eig``) for square systems; the validity
@@ -58,7 +57,8 @@ class PoleZero(eqx.Module):
         """The finite zero with the largest real part (differentiable; ``-inf`` if there is none)."""
         re = jnp.where(self.is_zero, jnp.real(self.zeros), -jnp.inf)
         idx = jnp.argmax(re, axis=-1)
-        return jnp.take_along_axis(self.zeros, idx[..., None], axis=-1)[..., 0]
+        z = jnp.take_along_axis(self.zeros, idx[..., None], axis=-1)[..., 0]
+        return jnp.where(jnp.any(self.is_zero, axis=-1), z, -jnp.inf + 0j)
 
 
 def _balanced(lin: Linearization):
@@ -70,14 +70,14 @@ def _balanced(lin: Linearization):
     return A, B, C, D
 
 
-def _square_down(B, C, D):
+def _square_down(B, C, D, seed=12345):
     n, m = B.shape
     p = C.shape[0]
     if p == m:
         return B, C, D
     k, big = min(p, m), max(p, m)
     # A fixed, well-conditioned combination (deterministic: no key needed).
-    W = np.linalg.qr(np.random.default_rng(12345).standard_normal((big, k)))[0]
+    W = np.linalg.qr(np.random.default_rng(seed).standard_normal((big, k)))[0]
     W = jnp.asarray(W)
     if p > m:
         return B, W.T @ C, W.T @ D
@@ -108,26 +108,36 @@ def _rank_ratio(A, B, C, D, z):
     return sv[k] / sv[0]
 
 
+def _match(za, oka, zb, okb, tol):
+    """Candidates of ``za`` that ``zb`` reproduces (relative distance below ``tol``)."""
+    za0 = jnp.where(oka, za, 0.0)
+    zb0 = jnp.where(okb, zb, 0.0)
+    dist = jnp.abs(za0[:, None] - zb0[None, :]) / (1.0 + jnp.abs(za0[:, None]))
+    dist = jnp.where(okb[None, :], dist, jnp.inf)
+    return oka & (jnp.min(dist, axis=1) < tol)
+
+
 def _zeros_one(A, B, C, D, tol, rank_tol):
-    n = A.shape[0]
-    As, Bs, Cs, Ds = A, B, C, D
-    Bq, Cq, Dq = _square_down(Bs, Cs, Ds)
-    rho = 1.0 + jnp.max(jnp.sum(jnp.abs(As), axis=1))
-    rho = jax.lax.stop_gradient(rho)
-    z1, ok1 = _candidates(As, Bq, Cq, Dq, 0.6180339887 * rho + 0.1)
-    z2, ok2 = _candidates(As, Bq, Cq, Dq, -1.4142135624 * rho - 0.3)
-    z1s = jnp.where(ok1, z1, 0.0)
-    z2s = jnp.where(ok2, z2, 0.0)
-    dist = jnp.abs(z1s[:, None] - z2s[None, :]) / (1.0 + jnp.abs(z1s[:, None]))
-    dist = jnp.where(ok2[None, :], dist, jnp.inf)
-    matched = ok1 & (jnp.min(dist, axis=1) < tol)
-    ratio = jax.vmap(lambda z: _rank_ratio(As, Bs, Cs, Ds, z))(jax.lax.stop_gradient(z1s))
-    valid = matched & (ratio < rank_tol)
+    rho = jax.lax.stop_gradient(1.0 + jnp.max(jnp.sum(jnp.abs(A), axis=1)))
+    s1, s2 = 0.6180339887 * rho + 0.1, -1.4142135624 * rho - 0.3
+    Bq, Cq, Dq = _square_down(B, C, D)
+    z1, ok1 = _candidates(A, Bq, Cq, Dq, s1)
+    z2, ok2 = _candidates(A, Bq, Cq, Dq, s2)
+    valid = _match(z1, ok1, z2, ok2, tol)
+    if B.shape[1] != C.shape[0]:
+        # Non-square: the square-down adds zeros of its own, which depend on the combination
+        # chosen; keep only candidates that a second, independent square-down also has and at
+        # which the original Rosenbrock matrix is rank deficient.
+        Bq2, Cq2, Dq2 = _square_down(B, C, D, seed=67890)
+        z3, ok3 = _candidates(A, Bq2, Cq2, Dq2, s1)
+        valid = valid & _match(z1, ok1, z3, ok3, tol)
+        ratio = jax.vmap(lambda z: _rank_ratio(A, B, C, D, z))(jax.lax.stop_gradient(jnp.where(ok1, z1, 0.0)))
+        valid = valid & (ratio < rank_tol)
+    z1s = jnp.where(valid, z1, 0.0)
     zeros = jnp.where(valid, z1s, jnp.inf + 0j)
     # Order: finite zeros first, by real part (a fixed-shape, vmappable layout).
     key = jnp.where(valid, jnp.real(z1s), jnp.inf)
     order = jnp.argsort(jax.lax.stop_gradient(key), stable=True)
-    del n
     return zeros[order], valid[order]
 
 

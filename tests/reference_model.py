@@ -24,8 +24,13 @@ Typical use::
     A, B, C, D = nv.jacobians(x0, u0, outputs=("V", "gamma"))   # central finite differences
     nv.rigid()                                          # the same vehicle without flexible modes
 
-All functions accept complex arrays (no ``abs``/``real`` inside the vector field), so
-``jacobians(..., method="complex")`` gives complex-step derivatives exact to rounding.
+The forces and the vector field accept complex arrays (no ``abs``/``real`` inside them), so
+``jacobians(..., method="complex")`` gives complex-step derivatives exact to rounding (for every
+output but Mach, whose piecewise temperature profile is evaluated at the real part).
+
+The module also has the scipy side of a pole/zero comparison: ``transmission_zeros`` (QZ on the
+Rosenbrock pencil, square systems, airframe alone) and ``rank_ratio`` (the rank-deficiency test
+of a candidate zero).
 """
 
 from __future__ import annotations

@@ -1,7 +1,6 @@
 """Linearization: the library's vector field and its exact Jacobians against the independent
 numpy transcription (central finite differences), outputs, python-control export, vmap."""
 
-import math
 
 import equinox as eqx
 import jax
@@ -134,10 +133,6 @@ def test_ganged_canard_linearization(three, nominal_condition):
     assert_matrix_close(lin.B, B, sx, np.array([0.1, 0.01]), msg="B")
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError, reason=(
-    "library bug: hsvjax/_linearize.py _parse_inputs maps 'delta_c' to its channel with "
-    "removesuffix('_c'), giving 'delta', so linearize(inputs=(..., 'delta_c')) raises "
-    "AttributeError: 'Inputs' object has no attribute 'delta'"))
 def test_independent_canard_input(three, three_trim):
     lin = hj.linearize(three, three_trim, inputs=("Phi", "delta_e", "delta_c"))
     nv = ref.NumpyVehicle.from_preset("three_mode")

@@ -262,10 +262,6 @@ def test_no_finite_zeros():
     assert not np.any(np.asarray(pz.is_zero))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "library bug: PoleZero.rightmost_zero() documents -inf when there is no finite zero but "
-    "returns the complex-infinity filler inf+0j of the zeros array (argmax of an all -inf row "
-    "picks slot 0)"))
 def test_rightmost_zero_without_zeros_is_minus_inf():
     pz = hj.poles_zeros(make_lin([[0, 1], [-2, -3]], [[0], [1]], [[1, 0]]))
     assert np.real(complex(pz.rightmost_zero())) == -np.inf
@@ -345,12 +341,6 @@ def test_non_square_parker(wide_output_models, actuators, outputs):
         assert z.size == 1 and abs(z[0]) < 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "library bug: for (Phi, delta_e) -> (V, gamma, alpha) poles_zeros reports a zero at "
-    "+491.115 that slycot's ab08nd does not find (the system has no finite zeros). It is a zero "
-    "of the fixed square-down that survives the rank test, because the relative smallest "
-    "singular value of the balanced Rosenbrock matrix falls like 1/|z| (6.7e-8 < rank_tol 1e-7 "
-    "at z = 491; below 1e-7 for every |z| > ~400)"))
 def test_non_square_parker_without_zeros(wide_output_models):
     lin = select_outputs(wide_output_models[False], ("V", "gamma", "alpha"))
     if has_slycot():

@@ -261,30 +261,15 @@ class LQI(Controller):
                    and any(_field_of(s) == f and s not in names for s in lin.state_names)]
         if partial:
             raise ValueError(f"exclude drops only some entries of {partial}; exclude whole fields.")
-        idx = np.asarray(keep)
-        A = lin.A[..., idx[:, None], idx[None, :]]
-        B = lin.B[..., idx, :]
-        C = lin.C[..., :, idx]
-        n, m, p = len(names), B.shape[-1], C.shape[-2]
-        Qm = _as_weight(bryson_weights(names) if Q is None else Q, n, "Q")
-        Rm = _as_weight(bryson_weights(lin.input_names) if R is None else R, m, "R")
-        if integral:
-            Qim = _as_weight(bryson_weights(tracked, BRYSON_INTEGRAL) if Qi is None else Qi, p, "Qi")
-            Cz = C
-        else:
-            Qim, Cz = jnp.zeros((0, 0)), jnp.zeros((0, n))
-        sx = jnp.array([_magnitude(s, BRYSON_STATE) for s in names])
-        su = jnp.array([_magnitude(s, BRYSON_INPUT) for s in lin.input_names])
-        K, K_i, P = lqi_gains(A, B, Cz, Qm, Rm, Qim, x_scale=sx, u_scale=su)
-        ctrl = cls(K=K, K_i=K_i, x_trim=lin.x0[..., idx], u_trim=lin.u0,
-                   u_hold=jnp.stack([tp.u.Phi, tp.u.delta_e], axis=-1), state_names=names,
-                   input_names=tuple(lin.input_names), tracked=tracked, integral=integral)
-        if not return_design:
-            return ctrl
-        Aa = jnp.block([[A, jnp.zeros((n, Cz.shape[0]))], [Cz, jnp.zeros((Cz.shape[0],) * 2)]])
-        Ba = jnp.concatenate([B, jnp.zeros((Cz.shape[0], m))], axis=0)
-        A_cl = Aa - Ba @ jnp.concatenate([K, K_i], axis=1)
-        return ctrl, LQIDesign(A=A, B=B, C=C, Q=Qm, R=Rm, Qi=Qim, P=P, A_cl=A_cl, state_names=names)
+        if Q is None:
+            Q = bryson_weights(names)
+        if R is None:
+            R = bryson_weights(lin.input_names)
+        if Qi is None:
+            Qi = bryson_weights(tracked, BRYSON_INTEGRAL)
+        u_hold = jnp.stack([tp.u.Phi, tp.u.delta_e], axis=-1)
+        ctrl, design = _design_core(cls, lin, u_hold, Q, R, Qi, tuple(keep), integral)
+        return (ctrl, design) if return_design else ctrl
 
     # ---------------------------------------------------------------------------- the interface
     @property
@@ -328,3 +313,32 @@ class LQI(Controller):
         for i, name in enumerate(self.input_names):
             vals[_input_base(name)] = u[i]
         return Inputs(**vals), xc_dot
+
+
+@eqx.filter_jit
+def _design_core(cls, lin, u_hold, Q, R, Qi, keep, integral):
+    """Reduce the linearization to the states ``keep``, augment and solve (one compiled call)."""
+    idx = np.asarray(keep)
+    names = tuple(lin.state_names[i] for i in keep)
+    tracked = tuple(lin.output_names)
+    A = lin.A[..., idx[:, None], idx[None, :]]
+    B = lin.B[..., idx, :]
+    C = lin.C[..., :, idx]
+    n, m, p = len(names), B.shape[-1], C.shape[-2]
+    Qm = _as_weight(Q, n, "Q")
+    Rm = _as_weight(R, m, "R")
+    if integral:
+        Qim, Cz = _as_weight(Qi, p, "Qi"), C
+    else:
+        Qim, Cz = jnp.zeros((0, 0)), jnp.zeros((0, n))
+    sx = jnp.array([_magnitude(s, BRYSON_STATE) for s in names])
+    su = jnp.array([_magnitude(s, BRYSON_INPUT) for s in lin.input_names])
+    K, K_i, P = lqi_gains(A, B, Cz, Qm, Rm, Qim, x_scale=sx, u_scale=su)
+    ctrl = cls(K=K, K_i=K_i, x_trim=lin.x0[..., idx], u_trim=lin.u0, u_hold=u_hold,
+               state_names=names, input_names=tuple(lin.input_names), tracked=tracked,
+               integral=integral)
+    pz = Cz.shape[0]
+    Aa = jnp.block([[A, jnp.zeros((n, pz))], [Cz, jnp.zeros((pz, pz))]])
+    Ba = jnp.concatenate([B, jnp.zeros((pz, m))], axis=0)
+    A_cl = Aa - Ba @ jnp.concatenate([K, K_i], axis=1)
+    return ctrl, LQIDesign(A=A, B=B, C=C, Q=Qm, R=Rm, Qi=Qim, P=P, A_cl=A_cl, state_names=names)
