@@ -5,3 +5,7 @@ from .base import OpenLoop as OpenLoop
 from .base import measure as measure
 from .feedback_linearization import FeedbackLinearization as FeedbackLinearization
 from .feedback_linearization import FLState as FLState
+from .lqr import LQI as LQI
+from .lqr import LQIDesign as LQIDesign
+from .lqr import bryson_weights as bryson_weights
+from .lqr import lqi_gains as lqi_gains

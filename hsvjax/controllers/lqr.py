@@ -17,17 +17,28 @@ for h); ``u`` is the actuator command (fuel ratio, rad).
 
 Altitude: ``h`` is a state of the plant whose open-loop pole is (numerically) at zero -- it only
 integrates ``V sin(gamma)`` and enters the forces through the dynamic pressure, a weak path. A
-weight-free ``h`` would make the CARE undetectable (no stabilizing solution), so by default ``h``
-is *removed from the design model and from the feedback* (its row and column of the
+weight-free ``h`` is detectable only through that weak path (the CARE is then nearly singular
+and the gains lean on the dynamic-pressure sensitivities), so by default ``h`` is *removed from
+the design model and from the feedback* (its row and column of the
 linearization are dropped; the controller does not measure it). The closed loop then leaves the
-altitude free to follow the commanded flight-path angle, which is what tracking (V, gamma) means;
-the integrators absorb the slow change of dynamic pressure as the vehicle climbs. Track ``h``
+altitude free to follow the commanded flight-path angle, which is what tracking (V, gamma) means.
+On the full linear model (h included) this loop has one eigenvalue exactly at zero -- the
+conserved combination ``h - V0 int(gamma - gamma_ref)``, not a drifting mode -- and the other
+poles within ~2 % of the design poles. The integrators absorb the change of dynamic pressure as
+the vehicle climbs only up to a type-1 loop's lag: a sustained 1 deg climb at Mach 10 loses about
+40 % of qbar a minute, and in ``fpa_step_60s`` gamma settles near 0.94 deg. Track ``h``
 (``tracked=("V", "h")``) or pass ``exclude=()`` with a weight on ``h`` to feed altitude back.
 
 Default weights (Bryson's rule, ``1 / max_deviation^2`` with the magnitudes in
 :data:`BRYSON_STATE`, :data:`BRYSON_INTEGRAL`, :data:`BRYSON_INPUT`): V 10 ft/s, alpha and theta
 1 deg, Q 2 deg/s, eta_i 1 (mode units), eta_dot_i 10/s, Phi 0.2, Phi_dot 2/s, delta_e 5 deg;
 integrals of the V error 20 ft, of the gamma error 1 deg s; commands Phi_c 0.2, delta_e_c 5 deg.
+They give a slowest closed-loop pair at about -0.13 +- 0.13j rad/s (three_mode at the fpa_step
+trim) and -0.17 +- 0.16j (parker2007 at 85,000 ft, qbar 2000 psf). The gamma integral weight
+sets the speed: in ``fpa_step`` (1 deg step at Mach 10, elevator limited to 20 deg with a
+14.6 deg trim) the default peaks at 18.8 deg of elevator, while a 0.5 deg s magnitude saturates
+it and the vehicle departs -- a fixed-point LQI at Mach 10 is slow (gamma about 0.4 deg after
+7 s, 0.99 deg after 22 s) because the climb needs a large normal acceleration.
 """
 
 from __future__ import annotations
@@ -140,6 +151,7 @@ def lqi_gains(A, B, C, Q, R, Qi, *, x_scale=None, u_scale=None):
     sx = jnp.ones(n) if x_scale is None else jnp.asarray(x_scale, dtype=float)
     su = jnp.ones(m) if u_scale is None else jnp.asarray(u_scale, dtype=float)
     sz = jnp.sqrt(jnp.sum((C * sx) ** 2, axis=1)) if p else jnp.zeros(0)
+    sz = jnp.where(sz > 0, sz, 1.0)
     sa = jnp.concatenate([sx, sz])
     # x = Sa xs, u = Su us:  dxs = Sa^-1 Aa Sa xs + Sa^-1 Ba Su us;  weights Sa Qa Sa, Su R Su.
     As = Aa * sa[None, :] / sa[:, None]
