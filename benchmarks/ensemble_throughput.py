@@ -307,13 +307,14 @@ def tracking_cost(res: hj.Simulation):
 
 
 def aot(fn, *args):
-    """Ahead-of-time trace+lower and compile: returns (compiled, t_lower, t_compile)."""
-    t0 = time.perf_counter()
+    """Ahead-of-time trace+lower and compile: returns (compiled, t_lower, t_compile, cpu_total)
+    (wall seconds, and the process CPU seconds of both together)."""
+    c0, t0 = time.process_time(), time.perf_counter()
     lowered = fn.lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    return compiled, t1 - t0, t2 - t1
+    return compiled, t1 - t0, t2 - t1, time.process_time() - c0
 
 
 def timed(compiled, *args):
@@ -401,8 +402,9 @@ def main(argv=None):
     # ---- JAX ensemble ---------------------------------------------------------------------------
     fwd = jax.jit(lambda v, c, s: hj.simulate_ensemble(v, c, s, batch_size=bs))
     print(f"\nJAX  hj.simulate_ensemble, n = {n}, batch_size = {bs}")
-    compiled, t_low, t_comp = aot(fwd, batch, ctrl, scenario)
+    compiled, t_low, t_comp, c_comp = aot(fwd, batch, ctrl, scenario)
     print(f"  trace+lower {t_low:6.1f} s, compile {t_comp:6.1f} s, together {t_low + t_comp:6.1f} s "
+          f"(process CPU {c_comp:.1f} s) "
           f"(target <= {TARGET_COMPILE_S:g} s: {mark(t_low + t_comp <= TARGET_COMPILE_S)})")
     res, t_run, c_run = timed(compiled, batch, ctrl, scenario)
     ok = np.asarray(res.ok)
@@ -512,16 +514,16 @@ def main(argv=None):
               + (f" (smaller than n = {n})" if n_grad < n else "") + f", batch_size = {gbs}, adjoint "
               + ("library default (RecursiveCheckpointAdjoint)" if args.checkpoints is None
                  else f"RecursiveCheckpointAdjoint(checkpoints={args.checkpoints})"))
-        fcomp, fl, fc = aot(jax.jit(loss), gains, gbatch, ctrl, scenario)
+        fcomp, fl, fc, fcc = aot(jax.jit(loss), gains, gbatch, ctrl, scenario)
         (J, okg), t_f, c_f = timed(fcomp, gains, gbatch, ctrl, scenario)
-        print(f"  forward J:  trace+lower {fl:6.1f} s, compile {fc:6.1f} s; run {t_f:8.2f} s "
+        print(f"  forward J:  trace+lower {fl:6.1f} s, compile {fc:6.1f} s (CPU {fcc:.1f} s); run {t_f:8.2f} s "
               f"(CPU {c_f:.2f} s); "
               f"J = {float(J):.6e}, successful {int(np.sum(okg))} of {n_grad}")
         vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
-        gcomp, gl, gc = aot(vg, gains, gbatch, ctrl, scenario)
+        gcomp, gl, gc, gcc = aot(vg, gains, gbatch, ctrl, scenario)
         ((Jg, _), grads), t_g, c_g = timed(gcomp, gains, gbatch, ctrl, scenario)
         ratio_g = t_g / t_f
-        print(f"  value_and_grad: trace+lower {gl:6.1f} s, compile {gc:6.1f} s "
+        print(f"  value_and_grad: trace+lower {gl:6.1f} s, compile {gc:6.1f} s (CPU {gcc:.1f} s) "
               f"(target <= {TARGET_COMPILE_S:g} s: {mark(gl + gc <= TARGET_COMPILE_S)}); run {t_g:8.2f} s "
               f"(CPU {c_g:.2f} s; {load()})")
         print(f"  J = {float(Jg):.6e}; dJ/dK_V = {np.array2string(np.asarray(grads[0]), precision=4)}, "
@@ -535,7 +537,8 @@ def main(argv=None):
     print(f"  simulations/s: JAX {sps_jax:.3f} (n = {n}), scipy {sps_sci:.4f} (n = {n_scipy}); "
           f"ratio {ratio:.1f}x (target >= {TARGET_SPEEDUP:g}x: {mark(ratio >= TARGET_SPEEDUP)}); "
           f"by CPU time {ratio_cpu:.1f}x")
-    print(f"  compile (trace+lower+compile) of the forward ensemble {t_low + t_comp:.1f} s "
+    print(f"  compile (trace+lower+compile) of the forward ensemble {t_low + t_comp:.1f} s wall, "
+          f"{c_comp:.1f} s CPU "
           f"(target <= {TARGET_COMPILE_S:g} s: {mark(t_low + t_comp <= TARGET_COMPILE_S)})")
     if not args.no_grad:
         print(f"  gradient / forward: {ratio_g:.2f} on n_grad = {n_grad} (target <= {TARGET_GRAD_RATIO:g}: "

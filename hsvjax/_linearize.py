@@ -53,7 +53,7 @@ class Linearization(eqx.Module):
     def scales(self):
         """Typical magnitudes of states, inputs and outputs (for balancing the model)."""
         sx = jnp.array([_scale_of(n, STATE_SCALES) for n in self.state_names])
-        su = jnp.array([_INPUT_SCALES[_CHANNEL[n]] for n in self.input_names])
+        su = jnp.array([_INPUT_SCALES.get(_CHANNEL.get(n, n), 1.0) for n in self.input_names])
         sy = jnp.array([_scale_of(n, {**STATE_SCALES, **_OUTPUT_SCALES}) for n in self.output_names])
         return sx, su, sy
 

@@ -10,7 +10,12 @@ study (S7) and the time-history plots of its Figs. 5–7.
 * :func:`parameter_variation` and :func:`stability_boundary` — S7: seed 000's climb (S1) flown on
   perturbed vehicles by the controller designed on the nominal one, and a bisection for the size of
   perturbation at which the loop is lost.
-* :func:`plot_time_histories`, :func:`plot_kec_sweep` — figures.
+* :func:`plot_time_histories`, :func:`plot_tracking_errors`, :func:`plot_kec_sweep` — figures.
+
+Seed 000's k_ec finding on our vehicles (see ``tests/test_studies.py``): the pitch zeros move
+away from the imaginary axis as |k_ec| grows, as in the seed, but the closed-loop aeroelastic
+(first-mode) pole loses, not gains, a little damping — our flexible couplings are weaker than the
+seed's heave-coupled truth model.
 
 Units: ft, ft/s, rad, rad/s, s (plots show angles in degrees).
 """
@@ -27,7 +32,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import atmosphere
 from . import presets as _presets
-from ._dynamics import Inputs, dynamics, state_names
+from ._dynamics import STATE_SCALES, Inputs, dynamics, state_names
 from ._linearize import Linearization, linearize
 from ._simulate import SimResult, Simulation, simulate
 from ._trim import FlightCondition, TrimPoint, trim
@@ -38,8 +43,9 @@ from .controllers.feedback_linearization import FeedbackLinearization, FLState
 from .references import Reference
 
 __all__ = [
-    "ClosedLoopModel", "closed_loop_model", "closed_loop_linearization", "has_integral_action",
-    "KecSweep", "kec_sweep", "VariationCase", "CASES", "ParameterVariation", "parameter_variation",
+    "ClosedLoopModel", "closed_loop_model", "ClosedLoopLinearization", "closed_loop_linearization",
+    "has_integral_action", "KecSweep", "kec_sweep", "VariationCase", "CASES", "ParameterVariation",
+    "parameter_variation",
     "StabilityBoundary", "stability_boundary", "TrackingErrors", "tracking_errors", "loop_lost",
     "plot_time_histories", "plot_tracking_errors", "plot_kec_sweep",
 ]
@@ -71,13 +77,20 @@ class ClosedLoopModel(NamedTuple):
     state_names: tuple
 
 
+def _check_controller(ctrl):
+    if not isinstance(ctrl, FeedbackLinearization):
+        raise TypeError("The closed-loop linearization needs a FeedbackLinearization (C1) "
+                        f"controller; got {type(ctrl).__name__}.")
+
+
 def has_integral_action(ctrl: FeedbackLinearization) -> bool:
     """Whether a C1 controller has integral action (a non-zero integral gain in either chain).
     Needs concrete gains; raises ``ValueError`` under a transformation where they are traced."""
     try:
         kv, kg = np.asarray(ctrl.K_V), np.asarray(ctrl.K_gamma)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError) as err:
-        raise ValueError("The controller's gains are traced: pass integral=True/False explicitly.") from err
+        raise ValueError("The controller's gains are traced: pass integral=True/False "
+                         "explicitly.") from err
     return bool(np.any(kv[..., 3] != 0) or np.any(kg[..., 3] != 0))
 
 
@@ -100,20 +113,24 @@ def closed_loop_model(veh: Vehicle, ctrl: FeedbackLinearization, tp: TrimPoint, 
     keep their reference filters elsewhere) and ``ValueError`` if the plant lacks the actuator
     states C1 measures.
     """
-    if not isinstance(ctrl, FeedbackLinearization):
-        raise TypeError("closed_loop_model: ctrl must be a FeedbackLinearization (C1) controller; "
-                        f"got {type(ctrl).__name__}.")
-    actuators = True if scenario is None else scenario.actuators
-    canard_input = False if scenario is None else scenario.canard_input
-    if not actuators:
+    _check_controller(ctrl)
+    if scenario is not None and not scenario.actuators:
         raise ValueError("C1 measures the fuel-actuator states (Phi, Phi_dot): linearize with a "
                          "plant that has actuators (a scenario with actuators=True).")
+    integral = has_integral_action(ctrl) if integral is None else bool(integral)
+    field, output, _, names = _closed_loop_parts(veh, ctrl, tp, scenario, integral)
+    z0, r0 = _equilibrium(veh, ctrl, tp, scenario, integral)
+    return ClosedLoopModel(field=field, output=output, z0=z0, r0=r0, state_names=names)
+
+
+def _closed_loop_parts(veh, ctrl, tp, scenario, integral):
+    """``(field, output, mismatch, state_names)`` of the closed loop (see closed_loop_model)."""
+    canard_input = False if scenario is None else scenario.canard_input
     if scenario is not None:
         veh = scenario.apply_limits(veh)
     x0 = tp.state(phi_actuator=True, surface_actuators=True, canard_actuator=canard_input)
     x0_flat, unravel = ravel_pytree(x0)
     n = x0_flat.shape[0]
-    integral = has_integral_action(ctrl) if integral is None else bool(integral)
     zero = jnp.zeros_like(tp.x.V)
 
     def command(x, ints, r):
@@ -142,25 +159,29 @@ def closed_loop_model(veh: Vehicle, ctrl: FeedbackLinearization, tp: TrimPoint, 
         x, _ = split(z)
         return jnp.stack([x.V, x.theta - x.alpha])
 
-    # Equilibrium: the commands are affine in the integrator states (with integral action) or in
-    # the setpoints (without), so one Newton step on "commands = trim inputs" solves it exactly.
     u_trim = jnp.stack([tp.u.Phi, tp.u.delta_e])
     r_trim = jnp.stack([tp.x.V, tp.x.gamma])
 
     def mismatch(p):
+        """Commands minus trim inputs at the trim state; ``p`` = integrator states (with
+        integral action) or setpoint offsets (without). Returns also z0, r0 for that p."""
         ints, r = (p, r_trim) if integral else (jnp.zeros(2), r_trim + p)
         u, _ = command(x0, ints, r)
-        return jnp.stack([u.Phi, u.delta_e]) - u_trim
+        z = jnp.concatenate([x0_flat, p]) if integral else x0_flat
+        return jnp.stack([u.Phi, u.delta_e]) - u_trim, (z, r)
 
-    m0, J = jax.linearize(mismatch, jnp.zeros(2))
+    names = state_names(x0) + (("int_V", "int_gamma") if integral else ())
+    return field, output, mismatch, names
+
+
+@eqx.filter_jit
+def _equilibrium(veh, ctrl, tp, scenario, integral):
+    # The commands are affine in the integrator states (with integral action) or in the setpoints
+    # (without), so one Newton step on "commands = trim inputs" solves it exactly.
+    _, _, mismatch, _ = _closed_loop_parts(veh, ctrl, tp, scenario, integral)
+    m0, J, _ = jax.linearize(mismatch, jnp.zeros(2), has_aux=True)
     p = -jnp.linalg.solve(jax.vmap(J, out_axes=1)(jnp.eye(2)), m0)
-    if integral:
-        z0, r0 = jnp.concatenate([x0_flat, p]), r_trim
-        names = state_names(x0) + ("int_V", "int_gamma")
-    else:
-        z0, r0 = x0_flat, r_trim + p
-        names = state_names(x0)
-    return ClosedLoopModel(field=field, output=output, z0=z0, r0=r0, state_names=names)
+    return mismatch(p)[1]
 
 
 def closed_loop_linearization(veh: Vehicle, ctrl: FeedbackLinearization, tp: TrimPoint, *,
@@ -177,15 +198,30 @@ def closed_loop_linearization(veh: Vehicle, ctrl: FeedbackLinearization, tp: Tri
         integral: whether the error integrals are states (default: from the gains; give it
             explicitly when vmapping over controllers).
 
-    Returns an :class:`hsvjax.Linearization` with inputs ``("V_ref", "gamma_ref")`` (ft/s, rad),
-    outputs ``("V", "gamma")``, states = plant states (``h, V, alpha, theta, Q, eta*, eta_dot*,
-    Phi, Phi_dot, delta_e``) then ``int_V``, ``int_gamma`` (integral action only); ``x0``/``u0``
-    hold the closed-loop equilibrium and the setpoints there (see :func:`closed_loop_model`).
+    Returns a :class:`ClosedLoopLinearization` (an :class:`hsvjax.Linearization`) with inputs
+    ``("V_ref", "gamma_ref")`` (ft/s, rad), outputs ``("V", "gamma")``, states = plant states
+    (``h, V, alpha, theta, Q, eta*, eta_dot*, Phi, Phi_dot, delta_e``) then ``int_V``,
+    ``int_gamma`` (integral action only); ``x0``/``u0`` hold the closed-loop equilibrium and the setpoints there (see :func:`closed_loop_model`).
     Pass it to :func:`hsvjax.poles_zeros`. Jitted; vmappable over vehicles, controllers and
     trims (with ``integral`` given).
     """
+    _check_controller(ctrl)
     integral = has_integral_action(ctrl) if integral is None else bool(integral)
     return _closed_loop_linearization(veh, ctrl, tp, scenario, integral)
+
+
+class ClosedLoopLinearization(Linearization):
+    """A :class:`hsvjax.Linearization` of a closed loop: the same fields, with typical magnitudes
+    for the controller states (``int_V`` ~10 ft, ``int_gamma`` ~1e-3 rad s) and for the
+    setpoint inputs (``V_ref`` ~100 ft/s, ``gamma_ref`` ~0.01 rad), so that
+    :func:`hsvjax.poles_zeros` balances it well (and accepts the setpoint input names)."""
+
+    def scales(self):
+        table = {**STATE_SCALES, "int_V": 10.0, "int_gamma": 1e-3, "V_ref": 100.0,
+                 "gamma_ref": 0.01, "gamma": 0.01}
+        pick = lambda names: jnp.array([table.get(n, table.get(n.rstrip("0123456789"), 1.0))
+                                        for n in names])
+        return pick(self.state_names), pick(self.input_names), pick(self.output_names)
 
 
 def _nearest(candidates, targets):
@@ -205,9 +241,9 @@ def _closed_loop_linearization(veh, ctrl, tp, scenario, integral):
     A, B = AB[:, :n], AB[:, n:]
     C = jax.jacfwd(model.output, argnums=0)(model.z0, model.r0)
     D = jax.jacfwd(model.output, argnums=1)(model.z0, model.r0)
-    return Linearization(A=A, B=B, C=C, D=D, state_names=model.state_names,
-                         input_names=("V_ref", "gamma_ref"), output_names=("V", "gamma"),
-                         x0=model.z0, u0=model.r0)
+    return ClosedLoopLinearization(A=A, B=B, C=C, D=D, state_names=model.state_names,
+                                   input_names=("V_ref", "gamma_ref"), output_names=("V", "gamma"),
+                                   x0=model.z0, u0=model.r0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,8 +279,9 @@ class KecSweep(eqx.Module):
 
         Of the finite zeros, the one at the origin (altitude) is dropped, then for each flexible
         mode the complex pair whose modulus is nearest the mode frequency (the flexible zeros); the
-        two that remain are the pitch zeros (seed 000: a real pair about symmetric about the
-        imaginary axis, the positive one non-minimum-phase). ``closed=True`` returns the
+        two that remain are the pitch zeros (seed 000: a real pair nearly symmetric about the
+        imaginary axis, the positive one non-minimum-phase; past k_ec ≈ -1.53 on our vehicles a
+        lightly damped complex pair). ``closed=True`` returns the
         closed-loop zeros nearest those (state feedback leaves the plant's zeros in place; the
         closed loop adds the two integrator zeros, see :meth:`integrator_zeros`)."""
         omega = np.asarray(self.mode_omega)
@@ -264,15 +301,16 @@ class KecSweep(eqx.Module):
         pitch = np.array(out)
         if not closed:
             return pitch
-        return np.array([_nearest(zc[okc], zp) for zc, okc, zp in
-                         zip(np.asarray(self.closed_loop.zeros), np.asarray(self.closed_loop.is_zero), pitch)])
+        cl = zip(np.asarray(self.closed_loop.zeros), np.asarray(self.closed_loop.is_zero), pitch)
+        return np.array([_nearest(zc[okc], zp) for zc, okc, zp in cl])
 
     def integrator_zeros(self) -> np.ndarray:
         """The closed-loop zeros the outer loop's error integrators add (the closed-loop zeros not
         among the plant's own), shape ``(n_kec, 2)``."""
         out = []
-        for zc, okc, zo, oko in zip(np.asarray(self.closed_loop.zeros), np.asarray(self.closed_loop.is_zero),
-                                    np.asarray(self.open_loop.zeros), np.asarray(self.open_loop.is_zero)):
+        cl, ol = self.closed_loop, self.open_loop
+        for zc, okc, zo, oko in zip(np.asarray(cl.zeros), np.asarray(cl.is_zero),
+                                    np.asarray(ol.zeros), np.asarray(ol.is_zero)):
             zc, zo = zc[okc], zo[oko]
             d = np.min(np.abs(zc[:, None] - zo[None, :]), axis=1) / (1.0 + np.abs(zc))
             extra = zc[np.argsort(-d)][:2]
@@ -290,10 +328,13 @@ class KecSweep(eqx.Module):
             out.append([p[np.argmin(np.abs(np.abs(p) - w))] for w in omega])
         return np.array(out)
 
-    def aeroelastic_mode(self, *, closed: bool = True) -> np.ndarray:
-        """The least-damped flexible (aeroelastic) pole per k_ec (largest damping-ratio margin
-        lost: smallest ``-Re p / |p|``), upper half plane, shape ``(n_kec,)``."""
+    def aeroelastic_mode(self, *, closed: bool = True, mode: int | None = None) -> np.ndarray:
+        """The aeroelastic pole per k_ec (upper half plane), shape ``(n_kec,)``: that of flexible
+        mode ``mode`` (0 = first bending mode, the one the loop acts on most), or with
+        ``mode=None`` the least-damped one of :meth:`flexible_poles` (smallest ``-Re p / |p|``)."""
         p = self.flexible_poles(closed=closed)
+        if mode is not None:
+            return p[:, mode]
         zeta = -p.real / np.abs(p)
         return p[np.arange(p.shape[0]), np.argmin(zeta, axis=1)]
 
@@ -373,7 +414,8 @@ def tracking_errors(res: Simulation, *, t_skip: float = 20.0) -> TrackingErrors:
         raise ValueError("tracking_errors takes one simulation; index a batched result first.")
     keep = (ts >= t_skip) & np.asarray(res.valid)
     nanmax = lambda a: float(np.max(a[keep])) if keep.any() else float("nan")
-    rng = lambda a: (float(np.min(a[keep])), float(np.max(a[keep]))) if keep.any() else (np.nan, np.nan)
+    nan2 = (float("nan"), float("nan"))
+    rng = lambda a: (float(np.min(a[keep])), float(np.max(a[keep]))) if keep.any() else nan2
     V = np.asarray(res.x.V)
     gamma = np.asarray(res.x.theta) - np.asarray(res.x.alpha)
     V_rel = nanmax(np.abs(V - np.asarray(res.ref.V)) / V)
@@ -386,21 +428,26 @@ def tracking_errors(res: Simulation, *, t_skip: float = 20.0) -> TrackingErrors:
         V_rel_m = g_m = float("nan")
     return TrackingErrors(
         V_rel=V_rel, gamma=g_err, V_rel_model=V_rel_m, gamma_model=g_m,
-        delta_e=tuple(np.degrees(rng(np.asarray(res.u.delta_e)))), Phi=rng(np.asarray(res.u.Phi)),
+        delta_e=tuple(float(v) for v in np.degrees(rng(np.asarray(res.u.delta_e)))),
+        Phi=rng(np.asarray(res.u.Phi)),
         eta1=rng(np.asarray(res.x.eta)[:, 0]), t_end=float(res.t_end),
         ok=bool(np.asarray(res.result == SimResult.successful)))
 
 
 def loop_lost(res: Simulation, *, gamma_tol: float = np.radians(0.5), V_tol: float = 0.01,
-              t_skip: float = 20.0) -> bool:
-    """Whether a run lost the loop: not successful (departed, diverged to the step cap, ...) or
-    tracking the controller's reference-model output worse than ``gamma_tol`` (rad) in gamma or
-    ``V_tol`` (relative) in V after ``t_skip`` s."""
+              Q_tol: float = np.radians(2.0), t_skip: float = 20.0) -> bool:
+    """Whether a run lost the loop: not successful (departed, or a diverging or violently
+    oscillating run that exhausted the solver's step budget), tracking the controller's
+    reference-model output worse than ``gamma_tol`` (rad) in gamma or ``V_tol`` (relative) in V,
+    or pitching faster than ``Q_tol`` (rad/s; an aeroelastic limit cycle that the saturated
+    elevator keeps bounded) after ``t_skip`` s. (S1's nominal run stays below 0.3 deg/s.)"""
     e = tracking_errors(res, t_skip=t_skip)
     if not e.ok:
         return True
     g, v = (e.gamma_model, e.V_rel_model) if np.isfinite(e.gamma_model) else (e.gamma, e.V_rel)
-    return bool(not (g <= gamma_tol and v <= V_tol))
+    keep = (np.asarray(res.ts) >= t_skip) & np.asarray(res.valid)
+    q = float(np.max(np.abs(np.asarray(res.x.Q)[keep]))) if keep.any() else float("nan")
+    return bool(not (g <= gamma_tol and v <= V_tol and q <= Q_tol))
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,23 +478,25 @@ class VariationCase(NamedTuple):
 CASES = (
     VariationCase("case 1: m, Iyy -5%", m=0.95, Iyy=0.95),
     VariationCase("case 2: m, Iyy +5%", m=1.05, Iyy=1.05),
-    VariationCase("case 3: m, Iyy +20%, omega -50%", m=1.20, Iyy=1.20, omega=0.50),
+    VariationCase("case 3: m, Iyy -20%, omega -40%", m=0.80, Iyy=0.80, omega=0.60),
 )
 """S7's default cases: seed 000's Table 3 values are not available (SCENARIOS.md S7), so ±5 % on
-m and I_yy, and an extreme case 3 that loses the loop."""
+m and I_yy, and an extreme case 3 — a lighter vehicle (fuel burned) with softer structure — that
+loses the loop through a growing first-mode (aeroelastic) oscillation. (A *heavier* vehicle with
+the same softer structure keeps the loop: the inertial coupling psi^2/I_yy shrinks.)"""
 
 
-class ParameterVariation(eqx.Module):
+class ParameterVariation(NamedTuple):
     """Result of :func:`parameter_variation`: the nominal run, one :class:`hsvjax.Simulation` per
     case (``results``, same order as ``cases``), their :class:`TrackingErrors` and whether each lost
     the loop (:func:`loop_lost`)."""
 
-    cases: tuple = eqx.field(static=True)
+    cases: tuple
     nominal: Simulation
     results: tuple
-    errors: tuple = eqx.field(static=True)
-    nominal_errors: TrackingErrors = eqx.field(static=True)
-    lost: tuple = eqx.field(static=True)
+    errors: tuple
+    nominal_errors: TrackingErrors
+    lost: tuple
 
 
 def _s7_setup(veh, ctrl, scenario):
@@ -468,7 +517,7 @@ def parameter_variation(veh: Vehicle | None = None, cases=CASES, *, ctrl=None, s
     Arguments:
         veh: the nominal vehicle (default ``presets.parker2007()``).
         cases: :class:`VariationCase` s (default :data:`CASES`: m and I_yy -5 %, +5 %, and case 3
-            with m, I_yy +20 % and the mode frequencies halved).
+            with m, I_yy -20 % and the mode frequencies -40 %).
         ctrl: the controller (default C1 ``from_seed(veh)`` with integral action, on the nominal
             vehicle).
         scenario: the scenario (default ``parker_climb``); reuse one object to share the compiled
@@ -502,7 +551,8 @@ class StabilityBoundary(NamedTuple):
     def factors(self, scale: float) -> dict:
         """The perturbation factors at ``scale``."""
         f = lambda x: 1.0 + scale * (x - 1.0)
-        return dict(m=f(self.case.m), Iyy=f(self.case.Iyy), omega=f(self.case.omega), zeta=f(self.case.zeta))
+        c = self.case
+        return dict(m=f(c.m), Iyy=f(c.Iyy), omega=f(c.omega), zeta=f(c.zeta))
 
 
 def stability_boundary(veh: Vehicle | None = None, case: VariationCase = CASES[2], *, ctrl=None,
@@ -600,11 +650,10 @@ def plot_time_histories(res: Simulation, *, axes=None, title=None, label=None, c
         else:
             (ln,) = ax.plot(t, y, color=color, linewidth=1.2, label=label)
             if references and k in refs:
-                ax.plot(t, refs[k], "--", color="0.35", linewidth=1.0,
-                        label="reference" if label is None else None)
+                ax.plot(t, refs[k], "--", color="0.35", linewidth=1.0, label="reference")
             if references and k in model:
                 ax.plot(t, mask(model[k]), ":", color="0.55", linewidth=1.0,
-                        label="reference model" if label is None else None)
+                        label="reference model")
         ax.set_title(f"{name} ({unit})", fontsize="medium")
         ax.grid(True, linewidth=0.3)
     for ax in axes[-1]:
@@ -631,7 +680,8 @@ def plot_tracking_errors(res: Simulation, *, axes=None, label=None, model: bool 
     V = np.asarray(res.x.V)
     gamma = np.asarray(res.x.theta) - np.asarray(res.x.alpha)
     if model and hasattr(res.xc, "ref_V"):
-        Vr, gr, what = np.asarray(res.xc.ref_V)[:, 0], np.asarray(res.xc.ref_gamma)[:, 0], "reference model"
+        Vr, gr = np.asarray(res.xc.ref_V)[:, 0], np.asarray(res.xc.ref_gamma)[:, 0]
+        what = "reference model"
     else:
         Vr, gr, what = np.asarray(res.ref.V), np.asarray(res.ref.gamma), "raw reference"
     ax1, ax2 = np.asarray(axes).flat
@@ -651,7 +701,7 @@ def plot_tracking_errors(res: Simulation, *, axes=None, label=None, model: bool 
 def plot_kec_sweep(sweep: KecSweep, *, closed: bool = True, axes=None):
     """Seed 000 Fig. 11 style: one column per k_ec with two zoomed pole/zero maps
     (:func:`hsvjax.plotting.pzmap`), the flexible band (top: aeroelastic poles and flexible zeros,
-    the least-damped aeroelastic mode marked) and the pitch region (bottom: the pitch zeros marked,
+    the first-bending aeroelastic mode marked) and the pitch region (bottom: the pitch zeros marked,
     the rigid and controller poles). ``closed=False`` draws the open-loop airframe instead.
     ``axes``: a 2×n array of Axes. Returns the Figure."""
     import matplotlib.pyplot as plt
@@ -665,7 +715,7 @@ def plot_kec_sweep(sweep: KecSweep, *, closed: bool = True, axes=None):
     fig = axes.flat[0].figure
     pz_all = sweep.closed_loop if closed else sweep.open_loop
     pitch = sweep.pitch_zeros(closed=closed)
-    aero = sweep.aeroelastic_mode(closed=closed)
+    aero = sweep.aeroelastic_mode(closed=closed, mode=0)
     flex = sweep.flexible_poles(closed=closed)
     w_max = float(np.max(np.asarray(sweep.mode_omega)))
     re_min = float(np.min(flex.real))
@@ -676,8 +726,10 @@ def plot_kec_sweep(sweep: KecSweep, *, closed: bool = True, axes=None):
         pzmap(pz, ax=top, zoom=(1.6 * re_min - 0.3, 0.6, 0.0, 1.12 * w_max), legend=(i == 0),
               title=f"k_ec = {k:g}: flexible band", color="C0")
         a = aero[i]
-        top.annotate(f"aeroelastic mode\n{a.real:.3f} ± {a.imag:.2f}j", xy=(a.real, a.imag),
-                     xytext=(0.35, 0.55 * w_max / (1.12 * w_max)), textcoords="axes fraction",
+        zeta = -a.real / abs(a)
+        top.annotate(f"aeroelastic mode (1st bending)\n{a.real:.3f} ± {a.imag:.2f}j, ζ = {zeta:.4f}",
+                     xy=(a.real, a.imag),
+                     xytext=(0.05, 0.62), textcoords="axes fraction",
                      fontsize="x-small", arrowprops=dict(arrowstyle="->", linewidth=0.7))
         p = pitch[i]
         P = float(np.nanmax(np.abs(p))) if np.any(np.isfinite(p)) else 5.0
@@ -689,7 +741,7 @@ def plot_kec_sweep(sweep: KecSweep, *, closed: bool = True, axes=None):
                             xy=(zp.real, zp.imag), xytext=(zp.real, zp.imag + 0.25 * P),
                             ha="center", fontsize="x-small",
                             arrowprops=dict(arrowstyle="->", linewidth=0.7))
-    fig.suptitle(("Closed loop, (V_ref, γ_ref) → (V, γ)" if closed else "Open loop, (Φ, δe) → (V, γ)")
-                 + (f" — {sweep.preset}" if sweep.preset else ""))
+    what = "Closed loop, (V_ref, γ_ref) → (V, γ)" if closed else "Open loop, (Φ, δe) → (V, γ)"
+    fig.suptitle(what + (f" — {sweep.preset}" if sweep.preset else ""))
     fig.tight_layout()
     return fig
