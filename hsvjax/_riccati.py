@@ -60,6 +60,7 @@ def _care_jvp(primals, tangents):
     return P, dP
 
 
+@jax.jit
 def lqr(A, B, Q, R):
     """LQR gain ``K = R^-1 B^T P`` (u = -K x) and the Riccati solution P."""
     A, B, Q, R = (jnp.asarray(M, dtype=float) for M in (A, B, Q, R))
