@@ -174,7 +174,7 @@ def _simulate(veh, ctrl, scenario, solver, rtol, atol, max_step, max_steps, satu
 
 
 def simulate(veh: Vehicle, ctrl: Controller, scenario, *, solver=None, rtol: float = 1e-7,
-             atol: float = 1e-7, max_step: float | None = None, max_steps: int = 20_000,
+             atol: float = 1e-7, max_step: float | None = None, max_steps: int = 100_000,
              saturation: str = "hard", adjoint=None, throw: bool = False) -> Simulation:
     """Fly ``ctrl`` on the plant ``veh`` through ``scenario``.
 
@@ -185,7 +185,8 @@ def simulate(veh: Vehicle, ctrl: Controller, scenario, *, solver=None, rtol: flo
         solver: a diffrax solver (default ``diffrax.Tsit5()``).
         rtol, atol: tolerances on the *scaled* state (relative to each state's typical size).
         max_step: largest step (s); default the scenario's (0.1 s for seed 000's runs).
-        max_steps: solver step cap (explicit, as reverse-mode differentiation needs).
+        max_steps: solver step cap (explicit, as reverse-mode differentiation needs). The
+            three-mode plant's 100 rad/s mode needs ~27,000 steps for the 400 s climb.
         saturation: "hard" (physical clip), "smooth" (for gradient-based tuning) or "none".
         adjoint: diffrax adjoint (default ``RecursiveCheckpointAdjoint()``: checkpointed backprop).
         throw: raise when the run is not successful (default: return the flagged result).
