@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from . import atmosphere
 from ._dynamics import Forces, Inputs, State, actual_inputs, dynamics, forces, state_scale
-from ._trim import TrimResult, trim
+from ._trim import trim
 from ._vehicle import Vehicle
 from .controllers.base import Controller, measure
 from .references import Reference

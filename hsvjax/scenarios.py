@@ -14,10 +14,8 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
-from . import atmosphere
 from ._trim import FlightCondition, _resolve_condition
 from ._vehicle import Vehicle, rad
 from .references import ClimbProfile, ConstantMachGamma

@@ -11,6 +11,7 @@ from jax.flatten_util import ravel_pytree
 
 import hsvjax as hj
 import reference_model as ref
+from helpers import perturbed
 
 H_NOM, V_NOM = 85_000.0, 7702.0808
 ACT_INPUTS = ("Phi_c", "delta_e_c")
@@ -30,14 +31,6 @@ def assert_matrix_close(actual, desired, row_scale, col_scale, rtol=1e-5, atol_r
     a = np.asarray(actual) * col_scale[None, :] / row_scale[:, None]
     d = np.asarray(desired) * col_scale[None, :] / row_scale[:, None]
     np.testing.assert_allclose(a, d, rtol=rtol, atol=atol_rel * np.max(np.abs(d)), err_msg=msg)
-
-
-def perturbed(veh, key, n, rel=0.05):
-    ks = jax.random.split(key, 4)
-    f = [1.0 + rel * jax.random.uniform(k, (n,), minval=-1.0, maxval=1.0) for k in ks]
-    return [eqx.tree_at(lambda v: (v.m, v.Iyy, v.CM_alpha, v.CL_de), veh,
-                        (veh.m * f[0][i], veh.Iyy * f[1][i], veh.CM_alpha * f[2][i],
-                         veh.CL_de * f[3][i])) for i in range(n)]
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,5 @@
 """Closed-loop simulation engine: accuracy against scipy, gradients, ensembles, S1 with C1."""
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp

@@ -14,6 +14,7 @@ import scipy.optimize
 
 import hsvjax as hj
 import reference_model as ref
+from helpers import perturbed
 
 H_NOM, V_NOM = 85_000.0, 7702.0808
 ACT_INPUTS = ("Phi_c", "delta_e_c")
@@ -77,14 +78,6 @@ def has_slycot():
 def control_zeros(lin):
     control = pytest.importorskip("control")
     return control.ss(*(np.asarray(getattr(lin, k)) for k in "ABCD")).zeros()
-
-
-def perturbed(veh, key, n, rel=0.05):
-    ks = jax.random.split(key, 4)
-    f = [1.0 + rel * jax.random.uniform(k, (n,), minval=-1.0, maxval=1.0) for k in ks]
-    return [eqx.tree_at(lambda v: (v.m, v.Iyy, v.CM_alpha, v.CL_de), veh,
-                        (veh.m * f[0][i], veh.Iyy * f[1][i], veh.CM_alpha * f[2][i],
-                         veh.CL_de * f[3][i])) for i in range(n)]
 
 
 @pytest.fixture(scope="module")
