@@ -324,6 +324,13 @@ def timed(compiled, *args):
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 
+def timed_best(compiled, *args, repeat=1):
+    """``timed`` ``repeat`` times: (out, best wall s, CPU s of that run, all wall times)."""
+    runs = [timed(compiled, *args) for _ in range(repeat)]
+    best = min(runs, key=lambda r: r[1])
+    return best[0], best[1], best[2], [r[1] for r in runs]
+
+
 def maxrss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
@@ -350,6 +357,8 @@ def main(argv=None):
     parser.add_argument("--duration", type=float, default=None, help="scenario duration, s (default 400; --quick 40)")
     parser.add_argument("--quick", action="store_true", help="smoke run: n = 16, 40 s of S1")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient part")
+    parser.add_argument("--repeat-grad", type=int, default=2,
+                        help="timed runs of the forward J and of the gradient; the best is used (default 2)")
     parser.add_argument("--checkpoints", type=int, default=None,
                         help="checkpoints of diffrax.RecursiveCheckpointAdjoint for the gradient "
                              "(default: the library's adjoint, O(sqrt(max_steps)) checkpoints)")
@@ -515,19 +524,32 @@ def main(argv=None):
               + ("library default (RecursiveCheckpointAdjoint)" if args.checkpoints is None
                  else f"RecursiveCheckpointAdjoint(checkpoints={args.checkpoints})"))
         fcomp, fl, fc, fcc = aot(jax.jit(loss), gains, gbatch, ctrl, scenario)
-        (J, okg), t_f, c_f = timed(fcomp, gains, gbatch, ctrl, scenario)
+        (J, okg), t_f, c_f, all_f = timed_best(fcomp, gains, gbatch, ctrl, scenario, repeat=args.repeat_grad)
         print(f"  forward J:  trace+lower {fl:6.1f} s, compile {fc:6.1f} s (CPU {fcc:.1f} s); run {t_f:8.2f} s "
-              f"(CPU {c_f:.2f} s); "
+              f"(best of {', '.join(f'{x:.2f}' for x in all_f)}; "
+              f"CPU {c_f:.2f} s); "
               f"J = {float(J):.6e}, successful {int(np.sum(okg))} of {n_grad}")
         vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
         gcomp, gl, gc, gcc = aot(vg, gains, gbatch, ctrl, scenario)
-        ((Jg, _), grads), t_g, c_g = timed(gcomp, gains, gbatch, ctrl, scenario)
+        ((Jg, _), grads), t_g, c_g, all_g = timed_best(gcomp, gains, gbatch, ctrl, scenario,
+                                                        repeat=args.repeat_grad)
         ratio_g = t_g / t_f
         print(f"  value_and_grad: trace+lower {gl:6.1f} s, compile {gc:6.1f} s (CPU {gcc:.1f} s) "
               f"(target <= {TARGET_COMPILE_S:g} s: {mark(gl + gc <= TARGET_COMPILE_S)}); run {t_g:8.2f} s "
-              f"(CPU {c_g:.2f} s; {load()})")
+              f"(best of {', '.join(f'{x:.2f}' for x in all_g)}; CPU {c_g:.2f} s; {load()})")
         print(f"  J = {float(Jg):.6e}; dJ/dK_V = {np.array2string(np.asarray(grads[0]), precision=4)}, "
               f"dJ/dK_gamma = {np.array2string(np.asarray(grads[1]), precision=4)}")
+        # Sanity check of the gradient: central difference of J along the normalised gradient
+        # (two more runs of the compiled forward J; no new compilation).
+        flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in tree])
+        gnorm = float(np.linalg.norm(flat(grads)))
+        eps = 1e-4 * float(np.linalg.norm(flat(gains)))
+        shift = lambda sgn: tuple(g0 + sgn * eps * g1 / gnorm for g0, g1 in zip(gains, grads))
+        Jp = float(jax.block_until_ready(fcomp(shift(1.0), gbatch, ctrl, scenario))[0])
+        Jm = float(jax.block_until_ready(fcomp(shift(-1.0), gbatch, ctrl, scenario))[0])
+        fd = (Jp - Jm) / (2.0 * eps)
+        print(f"  check: dJ along the normalised gradient, reverse mode {gnorm:.6e}, central difference "
+              f"(step {eps:.1e}) {fd:.6e}, relative difference {abs(fd - gnorm) / gnorm:.1e}")
         print(f"  gradient / forward run time: {ratio_g:.2f} (target <= {TARGET_GRAD_RATIO:g}: "
               f"{mark(ratio_g <= TARGET_GRAD_RATIO)}); by process CPU time {c_g / c_f:.2f}; per member vs the hard-saturation forward ensemble: "
               f"{(t_g / n_grad) / (t_run / n):.2f}")
