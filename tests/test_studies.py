@@ -225,14 +225,16 @@ def test_parameter_variation_cases(variation):
     assert e1.Phi[1] < nom.Phi[1] < e2.Phi[1]
     assert e1.delta_e[1] < nom.delta_e[1] < e2.delta_e[1]
     # case 3 loses the loop: a first-mode oscillation grows until the elevator saturates and the
-    # violent limit cycle exhausts the solver's step budget (flagged, samples after it are NaN)
+    # vehicle ends in a violent, bounded limit cycle. With the default step budget the solver gets
+    # through it, so the loss is judged on the trajectory (loop_lost), not on the solver's flag;
+    # if the run does stop early, it must be flagged and its late samples masked.
     res3, err3 = variation.results[2], variation.errors[2]
-    assert variation.lost[2] and not bool(res3.ok)
-    assert res3.result in (hj.SimResult.departed, hj.SimResult.max_steps_reached)
-    assert float(res3.t_end) < 390.0
+    assert variation.lost[2]
     assert err3.eta1[1] > 10.0 * nom.eta1[1] and err3.delta_e[1] > 29.9
-    v = np.asarray(res3.valid)
-    assert not v[-1] and np.all(np.isnan(np.asarray(res3.x.V)[~v]))
+    if not bool(res3.ok):
+        assert res3.result in (hj.SimResult.departed, hj.SimResult.max_steps_reached)
+        v = np.asarray(res3.valid)
+        assert not v[-1] and np.all(np.isnan(np.asarray(res3.x.V)[~v]))
 
 
 def test_case_3_is_linearly_unstable(parker, c1, nominal_condition):
