@@ -124,11 +124,9 @@ def member(batch: hj.Vehicle, i: int) -> hj.Vehicle:
 
 
 def shortened(scenario, duration: float):
-    """The scenario over ``duration`` seconds, saved every second.
-
-    ``Scenario.with_duration`` is the intended API; in this checkout it raises ``TypeError``
-    (duration and n_save are static fields, not leaves, so ``eqx.tree_at`` refuses them), so
-    fall back to ``dataclasses.replace``."""
+    """The scenario over ``duration`` seconds, saved every second (``Scenario.with_duration``;
+    early checkouts raised ``TypeError`` there, as ``eqx.tree_at`` cannot replace static fields,
+    so fall back to ``dataclasses.replace``)."""
     n_save = int(round(duration)) + 1
     try:
         return scenario.with_duration(duration, n_save)
