@@ -39,6 +39,7 @@ from ._zeros import transmission_zeros as transmission_zeros
 from . import controllers as controllers
 from . import references as references
 from . import scenarios as scenarios
+from . import analysis as analysis
 from . import _studies as studies
 from . import plotting as plotting
 from ._riccati import care as care

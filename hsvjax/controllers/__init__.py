@@ -9,3 +9,5 @@ from .lqr import LQI as LQI
 from .lqr import LQIDesign as LQIDesign
 from .lqr import bryson_weights as bryson_weights
 from .lqr import lqi_gains as lqi_gains
+from .hierarchical import Hierarchical as Hierarchical
+from .hierarchical import HierarchicalGains as HierarchicalGains

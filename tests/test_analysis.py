@@ -1,0 +1,94 @@
+"""Seed 001 Chapter 4: Lyapunov-derivative criterion and random gain search."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hsvjax as hj
+from hsvjax import analysis as an
+from hsvjax.controllers.hierarchical import CDMState, Hierarchical, HierarchicalGains, design_model
+from hsvjax.references import Reference
+
+
+@pytest.fixture(scope="module")
+def veh3():
+    return hj.presets.three_mode()
+
+
+@pytest.fixture(scope="module")
+def grid(veh3):
+    return an.condition_grid(veh3, n=2)
+
+
+@pytest.fixture(scope="module", params=["new", "original"])
+def ctrl(request, veh3):
+    if request.param == "new":
+        return Hierarchical.new(veh3, loop="interim")
+    return Hierarchical.original(veh3)
+
+
+def test_criterion_shapes_and_finiteness(ctrl, veh3, grid):
+    cr = an.lyapunov_criterion(ctrl, veh3, grid)
+    assert cr.vdot.shape == grid.M.shape
+    assert np.isfinite(float(cr.mean)) and np.isfinite(float(cr.max))
+    assert 0 <= int(cr.violations) <= grid.M.shape[0]
+    assert int(cr.violations) >= max(int(cr.n_vdot), int(cr.n_delta_e), int(cr.n_alpha_r))
+
+
+def test_criterion_gradient_matches_finite_differences(ctrl, veh3, grid):
+    def mean_of(k):
+        return an.lyapunov_criterion(an.with_gains(ctrl, HierarchicalGains(*k)), veh3, grid).mean
+
+    k0 = jnp.array([0.025, 0.2, 2.0, 5.0])
+    g = jax.grad(mean_of)(k0)
+    for i in range(4):
+        e = jnp.zeros(4).at[i].set(1e-5 * max(1.0, float(k0[i])))
+        fd = (mean_of(k0 + e) - mean_of(k0 - e)) / (2 * e[i])
+        np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9)
+
+
+def test_criterion_equals_direct_time_derivative(ctrl, veh3, grid):
+    """V' of eq. 4.2 = d/dt of V (eq. 4.1) along the closed-loop design-model flow (central
+    difference of V over x -/+ dt f(x)) at a few grid points."""
+    cr = an.lyapunov_criterion(ctrl, veh3, grid)
+    for k in (0, 5, 11):
+        g = jax.tree_util.tree_map(lambda a: a[k], grid)
+        s = g.state()
+        r = Reference(V=0.0, gamma=g.gamma_r, h=g.h, mach=g.M_r)
+        a_star = g.alpha_star if ctrl.variant == "new" else None
+        tm = ctrl.terms(s, r, alpha_star=a_star)
+        d = design_model(veh3, s, tm.Phi, tm.delta_e)
+        dt = 1e-4
+
+        def V_at(sign):
+            ss = CDMState(M=s.M + sign * dt * d.M, gamma=s.gamma + sign * dt * d.gamma,
+                          alpha=s.alpha + sign * dt * d.alpha, Q=s.Q + sign * dt * d.Q,
+                          h=s.h + sign * dt * d.h, theta=s.theta + sign * dt * d.theta, eta=s.eta, eta_dot=s.eta_dot)
+            return an.lyapunov_function(ctrl, ss, r, alpha_star=a_star)
+
+        direct = (V_at(1.0) - V_at(-1.0)) / (2 * dt)
+        np.testing.assert_allclose(cr.vdot[k], direct, rtol=1e-5, atol=1e-10)
+
+
+def test_random_gain_search_deterministic(veh3, grid):
+    ctrl = Hierarchical.new(veh3, loop="interim")
+    kw = dict(de_limit=jnp.inf)
+    a = an.random_gain_search(ctrl, veh3, grid, 64, jax.random.key(1), **kw)
+    b = an.random_gain_search(ctrl, veh3, grid, 64, jax.random.key(1), **kw)
+    np.testing.assert_array_equal(a.means, b.means)
+    assert float(a.gains.K1) == float(b.gains.K1)
+    for name, (lo, hi) in an.GAIN_RANGES.items():
+        v = np.asarray(getattr(a.samples, name))
+        assert v.min() >= lo and v.max() <= hi
+    if int(a.n_accepted) > 0:
+        ok = np.asarray(a.violations) == 0
+        assert float(a.mean) == pytest.approx(float(np.min(np.asarray(a.means)[ok])))
+
+
+def test_max_K2_original(veh3):
+    ctrl = Hierarchical.original(veh3)
+    k2 = float(an.max_K2_original(ctrl, veh3))
+    assert 0.0 < k2 < 1.0
+    # with K2 = K2_max alpha_r reaches 10 deg for a 1 deg step at M = M_r, de_zeta = 0
+    print("seed 001 §4.2 max K2 on three_mode:", k2)
