@@ -125,10 +125,8 @@ def linearize(veh: Vehicle, tp: TrimPoint, *, inputs=("Phi", "delta_e"), outputs
         return outputs_fn(veh, unravel(xf), make_u(du), tuple(outputs))
 
     du0 = jnp.zeros(len(base))
-    A = jax.jacfwd(f, argnums=0)(x0_flat, du0)
-    B = jax.jacfwd(f, argnums=1)(x0_flat, du0)
-    C = jax.jacfwd(g, argnums=0)(x0_flat, du0)
-    D = jax.jacfwd(g, argnums=1)(x0_flat, du0)
+    A, B = jax.jacfwd(f, argnums=(0, 1))(x0_flat, du0)
+    C, D = jax.jacfwd(g, argnums=(0, 1))(x0_flat, du0)
     return Linearization(A=A, B=B, C=C, D=D, state_names=state_names(x0), input_names=tuple(inputs),
                          output_names=tuple(outputs), x0=x0_flat, u0=u0)
 
