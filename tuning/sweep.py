@@ -1,0 +1,129 @@
+"""Seed 001 Chapter 5 on S2: Monte Carlo sweeps of both hierarchical controllers, 2 % and 20 % cases.
+
+    python tuning/sweep.py                          # n = 3000 per case, results in runs/seed001/
+    python tuning/sweep.py --n 500 --cases new-2%   # one case, fewer runs
+    python tuning/sweep.py --dask-workers 2         # chunks on a local Dask cluster
+    python tuning/sweep.py --ad                     # also exact AD sensitivities at the nominal vehicle
+
+Plant ``three_mode`` perturbed by ``hj.uncertainty.seed001(level)`` (seed 001 Table 5.1 mapped onto
+the curve-fitted model), scenario ``fpa_step`` (7 s, γ 0 → 1° at Mach 10). Controllers: the "new"
+law with seed 001's gains K = (0.025, 0.46, 3.8, 5.31), and the "original" law with K2 = 0.03 (the
+other gains the seed's): with the seed's K2 = 0.46 the original law departs at 0.7 s on the nominal
+plant (elevator demand beyond the limits), so it is run with the largest K2 we found to fly S2.
+
+Each case is one resumable ``hj.sweep`` folder (``runs/seed001/<controller>-<level>``): stop the script
+at any time and start it again to go on. Printed (and written to ``report.md`` in the output
+folder): final γ and Mach statistics (seed 001 Tables 5.2, 5.5), the share within ±5/10/20 % of the
+nominal run (Table 5.3), the significant regression coefficients (Tables 5.4, 5.6), failure
+counts; figures ``fan_*.png`` and ``hist_*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import hsvjax as hj  # noqa: E402
+
+CASES = ("original-2%", "new-2%", "original-20%", "new-20%")
+
+
+def controllers(veh):
+    G = hj.controllers.HierarchicalGains
+    return {"new": hj.controllers.Hierarchical.new(veh, gains=G.seed()),
+            "original": hj.controllers.Hierarchical.original(veh, gains=G(K2=0.03))}
+
+
+def report(outs: dict, ad: dict | None = None) -> str:
+    L = []
+    for var, label in (("gamma_final", "Final flight-path angle (deg)"), ("mach_final", "Final Mach")):
+        L += [f"\n### {label}: statistics (seed 001 Tables 5.2/5.5)\n",
+              "| case | runs used (failed) | nominal | mean | std | 95 % CI |", "|---|---|---|---|---|---|"]
+        for case, out in outs.items():
+            s = hj.stats.summary(out, var)
+            L.append(f"| {case} | {s.n} ({s.n_failed}) | {out.nominal_value(var):.4f} | {s.mean:.4f} | "
+                     f"{s.std:.4f} | {s.ci[0]:.4f} – {s.ci[1]:.4f} |")
+    L += ["\n### Share of final γ within ±5/10/20 % of the nominal run (seed 001 Table 5.3)\n",
+          "| case | ±5 % | ±10 % | ±20 % | (failed runs counted as outside) |", "|---|---|---|---|---|"]
+    for case, out in outs.items():
+        b = hj.stats.within_bands(out, "gamma_final")
+        L.append(f"| {case} | {100 * b.share[0]:.0f} % | {100 * b.share[1]:.0f} % | {100 * b.share[2]:.0f} % | "
+                 + " / ".join(f"{100 * x:.0f} %" for x in b.share_all) + " |")
+    for var in ("gamma_final", "mach_final"):
+        L.append(f"\n### Significant regression coefficients of {var} (95 % CI; seed 001 Tables 5.4/5.6)\n")
+        for case, out in outs.items():
+            r = hj.stats.regression(out, var)
+            L += [f"{case} (R² = {r.r2:.3f}, n = {r.n}):", "```", r.table(), "```"]
+            if ad is not None and case in ad:
+                L += ["regression vs AD at the nominal vehicle:", "```", hj.stats.compare(r, ad[case][var]), "```"]
+    L.append("\n### Failures\n")
+    for case, out in outs.items():
+        L.append(f"- {case}: {out.n_failed} of {out.n_done} failed {out.failures()}")
+    return "\n".join(L)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=3000, help="runs per case (3000)")
+    p.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    p.add_argument("--out", default="runs/seed001", help="output folder (runs/seed001)")
+    p.add_argument("--chunk-size", type=int, default=256)
+    p.add_argument("--seed", type=int, default=1, help="PRNG seed of the samples (1)")
+    p.add_argument("--dask-workers", type=int, default=0, help="run chunks on a LocalCluster of this many workers")
+    p.add_argument("--ad", action="store_true", help="AD sensitivities at the nominal vehicle (slow compile)")
+    args = p.parse_args(argv)
+
+    root = pathlib.Path(args.out)
+    root.mkdir(parents=True, exist_ok=True)
+    veh = hj.presets.three_mode()
+    sc = hj.scenarios.get("fpa_step")
+    ctrls = controllers(veh)
+    client = None
+    if args.dask_workers:
+        from distributed import Client, LocalCluster
+
+        client = Client(LocalCluster(n_workers=args.dask_workers, threads_per_worker=1, processes=True))
+    outs, ad = {}, {}
+    for case in args.cases:
+        name, level = case.split("-")
+        t0 = time.perf_counter()
+        out = hj.sweep(veh, ctrls[name], sc, hj.uncertainty.seed001(level), n=args.n,
+                       key=jax.random.key(args.seed), path=root / case, chunk_size=args.chunk_size, client=client)
+        print(f"{case}: {out} in {time.perf_counter() - t0:.0f} s")
+        outs[case] = out
+        if args.ad:
+            t0 = time.perf_counter()
+            ad[case] = hj.stats.ad_sensitivities(veh, ctrls[name], sc, hj.uncertainty.seed001(level))
+            print(f"  AD sensitivities in {time.perf_counter() - t0:.0f} s")
+    text = report(outs, ad if args.ad else None)
+    print(text)
+    (root / "report.md").write_text(text + "\n")
+    for var in ("gamma", "mach"):
+        fig, axes = plt.subplots(1, len(outs), figsize=(4 * len(outs), 3.2), sharey=True, squeeze=False)
+        for ax, (case, out) in zip(axes[0], outs.items()):
+            hj.stats.fan(out, var, ax=ax, title=case)
+        fig.tight_layout()
+        fig.savefig(root / f"fan_{var}.png", dpi=120)
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for case, out in outs.items():
+            hj.stats.histogram(out, var + "_final", ax=ax, label=case)
+        fig.tight_layout()
+        fig.savefig(root / f"hist_{var}.png", dpi=120)
+    print(f"report and figures in {root}/")
+    if client is not None:
+        client.close()
+
+
+if __name__ == "__main__":
+    main()
