@@ -73,9 +73,16 @@ def _sample_rows(model, key_data, indices):
     return model.sample_batch(jax.random.wrap_key_data(key_data), indices)
 
 
-@eqx.filter_jit
 def _simulate_rows(veh, ctrl, scenario, model, values, opts, traj):
-    vb = model.vehicles(veh, values)
+    # The model's inputs only (its name and distributions do not enter the compiled program).
+    return _simulate_inputs(veh, ctrl, scenario, model.inputs, values, opts, traj)
+
+
+@eqx.filter_jit
+def _simulate_inputs(veh, ctrl, scenario, inputs, values, opts, traj):
+    from .uncertainty import apply_inputs
+
+    vb = jax.vmap(lambda v: apply_inputs(inputs, veh, v))(values)
     kw = dict(opts)
     batch_size = kw.pop("batch_size")
     res = simulate_ensemble(vb, ctrl, scenario, batch_size=batch_size, **kw)

@@ -96,6 +96,10 @@ def _update(veh: Vehicle, name: str, idx, value, how: str) -> Vehicle:
 
 # ---- distributions ------------------------------------------------------------------------------
 
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
 class Distribution(eqx.Module):
     """A scalar distribution: ``sample(key)`` returns one float64 draw; ``center`` its nominal."""
 
@@ -113,7 +117,7 @@ class Distribution(eqx.Module):
     def describe(self) -> dict:
         d = {"type": type(self).__name__}
         for k in self.__dataclass_fields__:
-            d[k] = float(getattr(self, k))
+            d[k] = float(np.asarray(getattr(self, k)))
         return d
 
 
@@ -122,12 +126,12 @@ class Normal(Distribution):
     mean: 0.02 = "2 % of nominal"), optionally truncated to ``mean ± truncate`` standard deviations
     (use it when the value must stay physical, e.g. a positive scale factor)."""
 
-    mean: float = 1.0
-    sigma: float = 0.02
-    truncate: float = math.inf
+    mean: jax.Array = eqx.field(default=1.0, converter=_f64)
+    sigma: jax.Array = eqx.field(default=0.02, converter=_f64)
+    truncate: float = eqx.field(static=True, default=math.inf)
 
     def __check_init__(self):
-        if not self.sigma >= 0:
+        if not np.all(np.asarray(self.sigma) >= 0):
             raise ValueError(f"Normal: sigma must be >= 0 (relative to the mean), got {self.sigma}.")
         if not self.truncate > 0:
             raise ValueError(f"Normal: truncate is a number of standard deviations > 0, got {self.truncate}.")
@@ -141,20 +145,20 @@ class Normal(Distribution):
 
     @property
     def center(self):
-        return float(self.mean)
+        return self.mean
 
     def scaled(self, sigma):
-        return Normal(self.mean, float(sigma), self.truncate)
+        return Normal(self.mean, sigma, self.truncate)
 
 
 class Uniform(Distribution):
     """Uniform on ``[low, high]``."""
 
-    low: float = 0.0
-    high: float = 1.0
+    low: jax.Array = eqx.field(default=0.0, converter=_f64)
+    high: jax.Array = eqx.field(default=1.0, converter=_f64)
 
     def __check_init__(self):
-        if not self.low < self.high:
+        if not np.all(np.asarray(self.low) < np.asarray(self.high)):
             raise ValueError(f"Uniform: low ({self.low}) must be below high ({self.high}).")
 
     def sample(self, key):
@@ -162,17 +166,17 @@ class Uniform(Distribution):
 
     @property
     def center(self):
-        return 0.5 * (float(self.low) + float(self.high))
+        return 0.5 * (self.low + self.high)
 
 
 class LogNormal(Distribution):
     """Lognormal: ``median * exp(sigma_log * z)``, z standard normal (always positive)."""
 
-    median: float = 1.0
-    sigma_log: float = 0.02
+    median: jax.Array = eqx.field(default=1.0, converter=_f64)
+    sigma_log: jax.Array = eqx.field(default=0.02, converter=_f64)
 
     def __check_init__(self):
-        if not (self.median > 0 and self.sigma_log >= 0):
+        if not (np.all(np.asarray(self.median) > 0) and np.all(np.asarray(self.sigma_log) >= 0)):
             raise ValueError("LogNormal: median must be > 0 and sigma_log >= 0.")
 
     def sample(self, key):
@@ -180,7 +184,7 @@ class LogNormal(Distribution):
 
     @property
     def center(self):
-        return float(self.median)
+        return self.median
 
 
 # ---- uncertain inputs ---------------------------------------------------------------------------
@@ -233,7 +237,7 @@ class Param(Input):
 
     def nominal(self):
         c = self.dist.center if self.nominal_value is None else self.nominal_value
-        return jnp.asarray([c], dtype=jnp.float64)
+        return jnp.reshape(jnp.asarray(c, dtype=jnp.float64), (1,))
 
     def apply(self, veh, values, base):
         for name, idx in _resolve_fields(self.fields or (self.name,)):
@@ -321,7 +325,7 @@ class Derived(Input):
 
     def nominal(self):
         c = self.dist.center if self.nominal_value is None else self.nominal_value
-        return jnp.asarray([c], dtype=jnp.float64)
+        return jnp.reshape(jnp.asarray(c, dtype=jnp.float64), (1,))
 
     def apply(self, veh, values, base):
         return self.fn(veh, values[0], base)
@@ -428,8 +432,8 @@ class Model(eqx.Module):
         return jnp.concatenate([p.sample(jax.random.fold_in(k, j)) for j, p in enumerate(self.inputs)])
 
     def sample_batch(self, key, indices):
-        """Rows ``indices`` of the sample table, ``(len(indices), k)``."""
-        return jax.vmap(lambda i: self.sample(key, i))(jnp.asarray(indices))
+        """Rows ``indices`` of the sample table, ``(len(indices), k)`` (compiled)."""
+        return _sample_batch(self, key, jnp.asarray(indices))
 
     def nominal(self):
         """The nominal row (every input at its nominal value)."""
@@ -437,16 +441,11 @@ class Model(eqx.Module):
 
     def vehicle(self, veh: Vehicle, values) -> Vehicle:
         """``veh`` with one row of values applied (in input order)."""
-        base, pos = veh, 0
-        for p in self.inputs:
-            k = len(p.names)
-            veh = p.apply(veh, values[pos:pos + k], base)
-            pos += k
-        return veh
+        return apply_inputs(self.inputs, veh, values)
 
     def vehicles(self, veh: Vehicle, values) -> Vehicle:
         """A batched vehicle (leading axis) from a table of values ``(n, k)``."""
-        return jax.vmap(lambda v: self.vehicle(veh, v))(values)
+        return _vehicles(self.inputs, veh, jnp.asarray(values))
 
     def with_sigma(self, sigma: float, name: str | None = None) -> "Model":
         """Every normal input with relative standard deviation ``sigma`` (uniforms unchanged)."""
@@ -454,6 +453,26 @@ class Model(eqx.Module):
 
     def describe(self) -> dict:
         return {"name": self.name, "names": list(self.names), "inputs": [p.describe() for p in self.inputs]}
+
+
+@eqx.filter_jit
+def _sample_batch(model, key, indices):
+    return jax.vmap(lambda i: model.sample(key, i))(indices)
+
+
+@eqx.filter_jit
+def _vehicles(inputs, veh, values):
+    return jax.vmap(lambda v: apply_inputs(inputs, veh, v))(values)
+
+
+def apply_inputs(inputs, veh: Vehicle, values) -> Vehicle:
+    """``veh`` with one row of ``values`` put in by ``inputs`` (a Model's ``inputs``), in order."""
+    base, pos = veh, 0
+    for p in inputs:
+        k = len(p.names)
+        veh = p.apply(veh, values[pos:pos + k], base)
+        pos += k
+    return veh
 
 
 def normal(name, pct, fields=None, *, truncate=4.0, description=""):

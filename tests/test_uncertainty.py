@@ -1,0 +1,109 @@
+"""Uncertainty models: distributions, reproducible order-independent sampling, field mappings."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+
+import hsvjax as hj
+from hsvjax import uncertainty as U
+
+
+def test_sampling_is_a_function_of_key_and_index_only(key):
+    model = U.seed001("2%")
+    rows = np.asarray(model.sample_batch(key, jnp.arange(12)))
+    # any order, any split, one at a time: the same numbers
+    perm = np.array([7, 3, 11, 0, 5, 1, 2, 4, 6, 8, 9, 10])
+    np.testing.assert_array_equal(np.asarray(model.sample_batch(key, perm)), rows[perm])
+    shifted = np.asarray(model.sample_batch(key, jnp.arange(6, 18)))
+    np.testing.assert_array_equal(shifted[:6], rows[6:])
+    other = np.asarray(model.sample_batch(jax.random.key(1), jnp.arange(12)))
+    assert not np.allclose(other, rows)
+    assert rows.shape == (12, len(model.names)) == (12, 19)
+
+
+def test_distributions_match_their_laws(key):
+    n = 20000
+    draw = lambda d: np.asarray(jax.vmap(d.sample)(jax.random.split(key, n)))
+    x = draw(U.Normal(2.0, 0.1))  # sigma relative to the mean: 0.2
+    assert abs(x.mean() - 2.0) < 4 * 0.2 / np.sqrt(n) and abs(x.std() - 0.2) < 0.01
+    assert scipy.stats.kstest((x - 2.0) / 0.2, "norm").pvalue > 1e-3
+    t = draw(U.Normal(1.0, 0.2, truncate=1.0))
+    assert t.min() >= 0.8 - 1e-12 and t.max() <= 1.2 + 1e-12
+    u = draw(U.Uniform(480.0, 790.0))
+    assert u.min() >= 480 and u.max() <= 790
+    assert scipy.stats.kstest(u, "uniform", args=(480.0, 310.0)).pvalue > 1e-3
+    ln = draw(U.LogNormal(1.5, 0.3))
+    assert ln.min() > 0 and abs(np.median(ln) / 1.5 - 1) < 0.02
+    assert U.Uniform(0.0, 1.0).center == 0.5
+
+
+def test_param_fields_groups_and_entries(three):
+    p = U.Model([U.normal("lift", 2.0, ("lift",)), U.uniform("thr", 1.0, 1.05, ("beta[0,2,4,6]",)),
+                 U.Param("m_set", U.Uniform(100.0, 200.0), ("m",), how="set")])
+    v = p.vehicle(three, jnp.array([1.1, 1.02, 150.0]))
+    for name in U.GROUPS["lift"]:
+        np.testing.assert_allclose(getattr(v, name), 1.1 * getattr(three, name), rtol=1e-15)
+    b, b0 = np.asarray(v.beta), np.asarray(three.beta)
+    np.testing.assert_allclose(b[[0, 2, 4, 6]], 1.02 * b0[[0, 2, 4, 6]], rtol=1e-15)
+    np.testing.assert_array_equal(b[[1, 3, 5, 7]], b0[[1, 3, 5, 7]])
+    assert float(v.m) == 150.0 and float(v.CD_0) == float(three.CD_0)
+    with pytest.raises(ValueError, match="Unknown vehicle field"):
+        U.normal("x", 2.0, ("CL_alfa",))
+    with pytest.raises(ValueError, match="unique"):
+        U.Model([U.normal("m", 2.0), U.normal("m", 3.0)])
+    with pytest.raises(ValueError, match="low"):
+        U.Uniform(1.0, 0.0)
+
+
+def test_derived_mappings(three):
+    ff = U.Model([U.fuel_fraction()])
+    empty, full = ff.vehicle(three, jnp.array([0.0])), ff.vehicle(three, jnp.array([1.0]))
+    np.testing.assert_allclose([empty.m, empty.Iyy], [0.55 * three.m, 0.55 * three.Iyy], rtol=1e-15)
+    np.testing.assert_allclose([full.m, full.Iyy], [three.m, three.Iyy], rtol=1e-15)
+    st = U.Model([U.structural_temperature()])
+    # nose 700 F = the 700/300 F reference profile: unchanged; nose 900 F: the 900/500 column
+    np.testing.assert_allclose(st.vehicle(three, jnp.array([700.0])).omega, three.omega, rtol=1e-14)
+    np.testing.assert_allclose(st.vehicle(three, jnp.array([900.0])).omega, [23.0, 49.9, 98.9], rtol=1e-12)
+    np.testing.assert_allclose(st.vehicle(three, jnp.array([2000.0])).omega, [23.0, 49.9, 98.9], rtol=1e-12)
+    np.testing.assert_allclose(st.vehicle(three, jnp.array([550.0])).omega,  # mean 350 F
+                               [0.5 * (24.7 + 24.3), 0.5 * (53.5 + 52.6), 0.5 * (106.2 + 104.4)], rtol=1e-12)
+    # differentiable: d omega_1 / dT between 400 and 500 F mean = (23.9 - 24.3) / 100
+    g = jax.grad(lambda T: st.vehicle(three, jnp.array([T])).omega[0])(650.0)
+    np.testing.assert_allclose(g, -0.4 / 100, rtol=1e-12)
+
+
+def test_correlated_group(key, three):
+    corr = np.array([[1.0, 0.8], [0.8, 1.0]])
+    c = U.CorrelatedNormal(("lift", "drag"), (("lift",), ("drag",)), [0.05, 0.1], corr)
+    model = U.Model([c])
+    x = np.asarray(model.sample_batch(key, jnp.arange(20000)))
+    np.testing.assert_allclose(np.corrcoef(x.T)[0, 1], 0.8, atol=0.02)
+    np.testing.assert_allclose(x.std(axis=0), [0.05, 0.1], rtol=0.03)
+    v = model.vehicle(three, jnp.array([1.1, 0.9]))
+    np.testing.assert_allclose([v.CL_alpha, v.CD_0], [1.1 * three.CL_alpha, 0.9 * three.CD_0], rtol=1e-15)
+    with pytest.raises(ValueError, match="positive-definite"):
+        U.CorrelatedNormal(("a", "b"), (("m",), ("Iyy",)), [0.1, 0.1], [[1.0, 1.5], [1.5, 1.0]])
+
+
+def test_seed001_levels_and_batched_vehicles(key, three):
+    small, big = U.seed001("2%"), U.seed001("20%")
+    assert small.names == big.names and "fuel_fraction" in small.names
+    sd = lambda m, nm: float(m.inputs[m.names.index(nm)].dist.sigma)
+    assert sd(small, "Iyy") == 0.02 and sd(big, "Iyy") == 0.2 and sd(small, "N_gen") == 0.05
+    assert sd(small, "zeta") == sd(big, "zeta") == 0.2
+    nom = np.asarray(small.nominal())
+    assert nom[small.names.index("T_struct")] == 635.0 and nom[small.names.index("fuel_fraction")] == 0.5
+    # every seed001 draw is a physical vehicle (positive masses, frequencies, damping)
+    rows = np.asarray(big.sample_batch(key, jnp.arange(2000)))
+    vb = big.vehicles(three, rows)
+    v3 = big.vehicle(three, jnp.asarray(rows[3]))  # one row, eagerly == member 3 of the batch
+    for a, b in zip(jax.tree_util.tree_leaves(vb), jax.tree_util.tree_leaves(v3)):
+        np.testing.assert_allclose(a[3], b, rtol=1e-15)
+    assert np.all(np.asarray(vb.m) > 0) and np.all(np.asarray(vb.omega) > 0) and np.all(np.asarray(vb.zeta) > 0)
+    with pytest.raises(ValueError, match="2%"):
+        U.seed001("5%")
+    # only the distributions differ between levels: the put-in code (static structure) is the same
+    assert eqx.partition(small.inputs, eqx.is_array)[1] == eqx.partition(big.inputs, eqx.is_array)[1]
