@@ -11,7 +11,8 @@ through the scenario, and writes the results to the folder ``path``:
 * ``chunk_00000.npz``, ... — one file per chunk of ``chunk_size`` samples: ``index`` (sample
   numbers), ``params`` (``(m, k)``, columns ``param_names``), ``result`` (:class:`hsvjax.SimResult`
   code, 0 = successful), ``t_end`` (s), ``num_steps``, ``final_<var>`` (value at the end of the
-  scenario, NaN for a failed run) and ``traj_<var>`` (``(m, n_save)`` on the common grid ``ts``).
+  scenario; NaN where the run stopped early; :class:`SweepResult` sets it to NaN for every failed
+  run, e.g. a failed trim) and ``traj_<var>`` (``(m, n_save)`` on the common grid ``ts``).
   Each file is written to a temporary name and renamed (``os.replace``), so a killed sweep leaves
   only whole chunks; a restart skips them and gives the same numbers as an uninterrupted run.
 
@@ -231,6 +232,8 @@ class SweepResult:
         self.final = {v: cat("final_" + v, (0,)) for v in VARIABLES}
         self.traj = {v: cat("traj_" + v, (0, len(self.ts))) for v in m["trajectories"]}
         self.ok = self.result == 0
+        for v in self.final.values():  # a failed run has no final value (e.g. a failed trim)
+            v[~self.ok] = np.nan
         nom_path = self.path / "nominal.npz"
         self.nominal = None
         if nom_path.exists():
@@ -336,6 +339,10 @@ def sweep(veh, ctrl, scenario, model, *, n: int, key, path, chunk_size: int = 25
     opts = dict(batch_size=batch_size, saturation=saturation, rtol=float(rtol), atol=float(atol),
                 max_steps=int(max_steps))
     key_data, key_impl = _key_data(key)
+    # Canonical float64/int arrays (no weak types), exactly as a Dask worker rebuilds them, so both
+    # compile the same program (and a worker can load it from the persistent compilation cache).
+    veh, ctrl, scenario, model = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(np.asarray(x)) if eqx.is_array(x) else x, (veh, ctrl, scenario, model))
     path = pathlib.Path(path)
     path.mkdir(parents=True, exist_ok=True)
     manifest = _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj)

@@ -183,6 +183,37 @@ def regression(data, output: str | None = None, inputs=None, *, level: float = 0
 
 # ---- exact local sensitivities ------------------------------------------------------------------
 
+def _final_outputs(x, veh, ctrl, scenario, inputs, bases, opts):
+    import jax.numpy as jnp
+
+    from ._simulate import simulate
+    from ._sweep import _VARS
+    from .uncertainty import apply_inputs
+
+    res = simulate(apply_inputs(inputs, veh, x), ctrl, scenario, **dict(opts))
+    return jnp.stack([_VARS[b][0](res)[-1] for b in bases]), res.result._value
+
+
+def _jit(fn):
+    import equinox as eqx
+
+    return eqx.filter_jit(fn)
+
+
+_final_outputs_jit = None
+_jacobian_jit = None
+
+
+def _compiled():
+    global _final_outputs_jit, _jacobian_jit
+    if _final_outputs_jit is None:
+        import jax
+
+        _final_outputs_jit = _jit(_final_outputs)
+        _jacobian_jit = _jit(lambda x, *a: jax.jacrev(lambda z: _final_outputs(z, *a)[0])(x))
+    return _final_outputs_jit, _jacobian_jit
+
+
 def ad_sensitivities(veh, ctrl, scenario, model, outputs=("gamma_final", "mach_final"), *, at=None,
                      saturation: str = "hard", rtol: float = 1e-7, atol: float = 1e-7,
                      max_steps: int = 100_000) -> dict:
@@ -193,35 +224,25 @@ def ad_sensitivities(veh, ctrl, scenario, model, outputs=("gamma_final", "mach_f
     Returns ``{output: array (k,)}`` over ``model.names``, in the units of :func:`regression`'s
     slopes. With ``saturation="hard"`` the derivative through a saturated actuator is zero (the
     true derivative of that plant); pass ``"smooth"`` for the smoothed plant. Raises
-    ``RuntimeError`` when the nominal run is not successful.
+    ``RuntimeError`` when the run at that point is not successful. (Compiling the reverse pass of
+    the S2 closed loop takes one to two minutes on a CPU.)
     """
-    import equinox as eqx
-    import jax
     import jax.numpy as jnp
+    import numpy as np
 
-    from ._simulate import simulate
     from ._sweep import _VARS
 
-    bases = [o[:-6] if o.endswith("_final") else o for o in outputs]
+    bases = tuple(o[:-6] if o.endswith("_final") else o for o in outputs)
     for b in bases:
         if b not in _VARS:
             raise ValueError(f"ad_sensitivities: unknown output {b!r}; choose from {tuple(_VARS)}.")
     x0 = model.nominal() if at is None else jnp.asarray(at, dtype=jnp.float64)
-
-    @eqx.filter_jit
-    def f(x, veh, ctrl, scenario, model):
-        res = simulate(model.vehicle(veh, x), ctrl, scenario, saturation=saturation, rtol=rtol, atol=atol,
-                       max_steps=max_steps)
-        return jnp.stack([_VARS[b][0](res)[-1] for b in bases]), res.result._value
-
-    @eqx.filter_jit
-    def jac(x, veh, ctrl, scenario, model):
-        return jax.jacrev(lambda z: f(z, veh, ctrl, scenario, model)[0])(x)
-
-    y, code = f(x0, veh, ctrl, scenario, model)
+    opts = (("saturation", saturation), ("rtol", float(rtol)), ("atol", float(atol)), ("max_steps", int(max_steps)))
+    f, jac = _compiled()
+    _, code = f(x0, veh, ctrl, scenario, model.inputs, bases, opts)
     if int(code) != 0:
-        raise RuntimeError("ad_sensitivities: the nominal run is not successful; no derivative there.")
-    J = np.asarray(jac(x0, veh, ctrl, scenario, model))
+        raise RuntimeError("ad_sensitivities: the run at this point is not successful; no derivative there.")
+    J = np.asarray(jac(x0, veh, ctrl, scenario, model.inputs, bases, opts))
     return {o: J[i] for i, o in enumerate(outputs)}
 
 

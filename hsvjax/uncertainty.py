@@ -21,7 +21,10 @@ draws the same numbers however it is split into chunks or across machines.
 
 The "nominal" value of an input is its distribution's centre (the mean of a normal, the midpoint
 of a uniform, the median of a lognormal) unless given; the nominal run of a sweep applies every
-input at its nominal value — the seed's "trajectory with the standard deviation set to zero".
+input at its nominal value — the seed's "trajectory with the standard deviation set to zero". In
+:func:`seed001` the uniform inputs have the nominal values that leave the vehicle unchanged (full
+fuel, the 700 °F reference temperature, the lower heating value), so the nominal run is the
+unperturbed design vehicle the controllers were built for.
 
 :func:`seed001` is seed 001's Table 5.1 mapped onto the curve-fitted model (see its docstring).
 """
@@ -383,14 +386,16 @@ def temperature_mode_map(veh: Vehicle, temperature, base: Vehicle) -> Vehicle:
     return eqx.tree_at(lambda v: v.omega, veh, veh.omega * jnp.concatenate([ratio[:n], ones]))
 
 
-def fuel_fraction(dist: Distribution | None = None, *, name="fuel_fraction", nominal=None) -> Derived:
-    """Fuel fraction, default U(0, 1), mapped by :func:`fuel_mass_map`."""
+def fuel_fraction(dist: Distribution | None = None, *, name="fuel_fraction", nominal=1.0) -> Derived:
+    """Fuel fraction, default U(0, 1), mapped by :func:`fuel_mass_map`; nominal 1 (the full vehicle,
+    i.e. the unperturbed preset)."""
     return Derived(name, Uniform(0.0, 1.0) if dist is None else dist, fuel_mass_map, nominal,
                    "fuel fraction (0 empty, 1 full) -> m, Iyy")
 
 
-def structural_temperature(dist: Distribution | None = None, *, name="T_struct", nominal=None) -> Derived:
-    """Structural temperature in °F, default U(480, 790), mapped by :func:`temperature_mode_map`."""
+def structural_temperature(dist: Distribution | None = None, *, name="T_struct", nominal=700.0) -> Derived:
+    """Structural temperature in °F, default U(480, 790), mapped by :func:`temperature_mode_map`;
+    nominal 700 °F (the reference profile of the presets' mode frequencies)."""
     return Derived(name, Uniform(480.0, 790.0) if dist is None else dist, temperature_mode_map, nominal,
                    "structural (nose) temperature, degF -> mode frequencies")
 
@@ -481,9 +486,9 @@ def normal(name, pct, fields=None, *, truncate=4.0, description=""):
     return Param(name, Normal(1.0, pct / 100.0, truncate), tuple(fields or (name,)), "scale", None, description)
 
 
-def uniform(name, low, high, fields=None, *, description=""):
-    """A scale factor ~ U(low, high) put into ``fields``."""
-    return Param(name, Uniform(low, high), tuple(fields or (name,)), "scale", None, description)
+def uniform(name, low, high, fields=None, *, nominal=None, description=""):
+    """A scale factor ~ U(low, high) put into ``fields`` (nominal: the midpoint unless given)."""
+    return Param(name, Uniform(low, high), tuple(fields or (name,)), "scale", nominal, description)
 
 
 def seed001(level: str = "2%") -> Model:
@@ -538,7 +543,7 @@ def seed001(level: str = "2%") -> Model:
         Derived("cp", Normal(1.0, pct(2.0) / 100, 4.0), _divide_thrust_phi, None, "specific heat at constant pressure"),
         normal("eta_c", pct(2.0), ("thrust_phi",), description="combustion efficiency"),
         normal("eta_n", pct(2.0), ("thrust",), description="nozzle efficiency"),
-        uniform("H_f", 1.00, 1.05, ("thrust_phi",), description="heating value of H2"),
+        uniform("H_f", 1.00, 1.05, ("thrust_phi",), nominal=1.0, description="heating value of H2"),
         normal("mdot", pct(2.0), ("thrust",), description="engine mass flow"),
         normal("P2_shock", pct(2.0), ("lift",), description="pressure after the oblique shock"),
         normal("T2_shock", pct(2.0), ("CD_alpha", "CD_alpha2"), description="temperature after the oblique shock"),

@@ -95,7 +95,10 @@ def test_seed001_levels_and_batched_vehicles(key, three):
     assert sd(small, "Iyy") == 0.02 and sd(big, "Iyy") == 0.2 and sd(small, "N_gen") == 0.05
     assert sd(small, "zeta") == sd(big, "zeta") == 0.2
     nom = np.asarray(small.nominal())
-    assert nom[small.names.index("T_struct")] == 635.0 and nom[small.names.index("fuel_fraction")] == 0.5
+    assert nom[small.names.index("T_struct")] == 700.0 and nom[small.names.index("fuel_fraction")] == 1.0
+    # the nominal row leaves the design vehicle unchanged
+    for a, b in zip(jax.tree_util.tree_leaves(small.vehicle(three, small.nominal())), jax.tree_util.tree_leaves(three)):
+        np.testing.assert_allclose(a, b, rtol=1e-15)
     # every seed001 draw is a physical vehicle (positive masses, frequencies, damping)
     rows = np.asarray(big.sample_batch(key, jnp.arange(2000)))
     vb = big.vehicles(three, rows)
