@@ -200,23 +200,22 @@ def _jit(fn):
     return eqx.filter_jit(fn)
 
 
-_final_outputs_jit = None
-_jacobian_jit = None
+_JITS = {}
 
 
-def _compiled():
-    global _final_outputs_jit, _jacobian_jit
-    if _final_outputs_jit is None:
+def _compiled(mode="reverse"):
+    """(forward function, Jacobian function), compiled once per process and reused."""
+    if mode not in _JITS:
         import jax
 
-        _final_outputs_jit = _jit(_final_outputs)
-        _jacobian_jit = _jit(lambda x, *a: jax.jacrev(lambda z: _final_outputs(z, *a)[0])(x))
-    return _final_outputs_jit, _jacobian_jit
+        jac = jax.jacrev if mode == "reverse" else jax.jacfwd
+        _JITS[mode] = (_jit(_final_outputs), _jit(lambda x, *a: jac(lambda z: _final_outputs(z, *a)[0])(x)))
+    return _JITS[mode]
 
 
 def ad_sensitivities(veh, ctrl, scenario, model, outputs=("gamma_final", "mach_final"), *, at=None,
                      saturation: str = "hard", rtol: float = 1e-7, atol: float = 1e-7,
-                     max_steps: int = 100_000) -> dict:
+                     max_steps: int = 100_000, mode: str = "reverse") -> dict:
     """d(output)/d(input) of the closed loop at the nominal inputs of ``model`` (or ``at``, a row
     of values), by ``jax.jacrev`` through the trim and the simulation; the outputs are the sweep's
     (``"gamma_final"`` in deg, ``"mach_final"``, ... of :data:`hsvjax._sweep.VARIABLES`).
@@ -224,8 +223,10 @@ def ad_sensitivities(veh, ctrl, scenario, model, outputs=("gamma_final", "mach_f
     Returns ``{output: array (k,)}`` over ``model.names``, in the units of :func:`regression`'s
     slopes. With ``saturation="hard"`` the derivative through a saturated actuator is zero (the
     true derivative of that plant); pass ``"smooth"`` for the smoothed plant. Raises
-    ``RuntimeError`` when the run at that point is not successful. (Compiling the reverse pass of
-    the S2 closed loop takes one to two minutes on a CPU.)
+    ``RuntimeError`` when the run at that point is not successful. ``mode="reverse"``
+    (``jax.jacrev`` with diffrax's checkpointed adjoint) or ``"forward"`` (``jax.jacfwd`` with
+    ``diffrax.ForwardMode``; one tangent per input). Compiling the reverse pass of the S2 closed
+    loop takes one to three minutes on a CPU.
     """
     import jax.numpy as jnp
     import numpy as np
@@ -237,8 +238,14 @@ def ad_sensitivities(veh, ctrl, scenario, model, outputs=("gamma_final", "mach_f
         if b not in _VARS:
             raise ValueError(f"ad_sensitivities: unknown output {b!r}; choose from {tuple(_VARS)}.")
     x0 = model.nominal() if at is None else jnp.asarray(at, dtype=jnp.float64)
+    if mode not in ("reverse", "forward"):
+        raise ValueError(f"ad_sensitivities: mode must be 'reverse' or 'forward', got {mode!r}.")
     opts = (("saturation", saturation), ("rtol", float(rtol)), ("atol", float(atol)), ("max_steps", int(max_steps)))
-    f, jac = _compiled()
+    if mode == "forward":
+        import diffrax
+
+        opts = opts + (("adjoint", diffrax.ForwardMode()),)
+    f, jac = _compiled(mode)
     _, code = f(x0, veh, ctrl, scenario, model.inputs, bases, opts)
     if int(code) != 0:
         raise RuntimeError("ad_sensitivities: the run at this point is not successful; no derivative there.")

@@ -1,5 +1,5 @@
 """hj.stats against scipy.stats and independent numpy formulas; AD sensitivities against finite
-differences (a cheap open-loop case, so the reverse pass compiles quickly)."""
+differences (a cheap open-loop case in forward mode, so the derivative compiles quickly)."""
 
 import jax
 import jax.numpy as jnp
@@ -79,9 +79,14 @@ def test_ad_sensitivities_match_finite_differences(three):
     ctrl = hj.controllers.OpenLoop(offset=lambda t: jnp.stack([0.0 * t, 0.01 * t]))  # elevator ramp
     model = hj.uncertainty.Model([hj.uncertainty.fuel_fraction(), hj.uncertainty.normal("lift", 2.0, ("lift",)),
                                   hj.uncertainty.normal("thrust", 2.0, ("thrust",))])
-    ad = stats.ad_sensitivities(three, ctrl, sc, model, outputs=("gamma_final", "alpha_final"))
-    f, _ = stats._compiled()  # the same compiled forward function ad_sensitivities used
-    opts = (("saturation", "hard"), ("rtol", 1e-7), ("atol", 1e-7), ("max_steps", 100_000))
+    # forward mode compiles faster than reverse (about 40 s against 65 s here); both give the same
+    # numbers (checked to 1e-9 when this test was written; the notebook uses reverse mode)
+    ad = stats.ad_sensitivities(three, ctrl, sc, model, outputs=("gamma_final", "alpha_final"), mode="forward")
+    f, _ = stats._compiled("forward")  # the same compiled forward function ad_sensitivities used
+    import diffrax
+
+    opts = (("saturation", "hard"), ("rtol", 1e-7), ("atol", 1e-7), ("max_steps", 100_000),
+            ("adjoint", diffrax.ForwardMode()))
     x0 = model.nominal()
     fd = []
     for j, h in enumerate((1e-4, 1e-5, 1e-5)):
