@@ -53,3 +53,4 @@ from . import stats as stats
 from ._sweep import SweepResult as SweepResult
 from ._sweep import load_sweep as load_sweep
 from ._sweep import sweep as sweep
+from . import tuning as tuning

@@ -35,6 +35,11 @@ from .controllers.hierarchical import (ENVELOPE, CDMState, Hierarchical, Hierarc
                                        design_model)
 from .references import Reference
 
+TRIMMABLE_ENVELOPE = dict(alpha=(0.0, math.radians(4.0)))
+"""Table 4.1 with alpha limited to [0, 4] deg: on ``three_mode`` the laws need more than 20 deg of
+elevator at alpha = 10 deg whatever the gains (the pitch moment there is beyond the elevator's
+authority), so the seed's acceptance rule can only be met where the vehicle can be trimmed."""
+
 GAIN_RANGES = dict(K1=(0.0, 0.05), K2=(0.0, 0.5), K3=(0.0, 4.0), K4=(0.0, 10.0))
 """Seed 001 Table 4.2."""
 
@@ -60,14 +65,21 @@ class ConditionGrid(eqx.Module):
 
 
 def condition_grid(veh: Vehicle, n: int = 3, gamma_r_deg=(0.0, 1.0), mach_r: float = 10.0,
-                   qbar: float = 1500.0) -> ConditionGrid:
+                   qbar: float = 1500.0, envelope: dict | None = None) -> ConditionGrid:
     """Full-factorial grid of Table 4.1 with ``n`` points per axis (M, alpha, gamma, Q) times the
     reference flight-path angles ``gamma_r_deg``; altitude and flexible states of the trim at
-    ``mach_r``/``qbar``; alpha* from trims of ``veh`` at each gamma_r."""
+    ``mach_r``/``qbar``; alpha* from trims of ``veh`` at each gamma_r. ``envelope`` overrides axes
+    of Table 4.1: ``{"mach": (lo, hi), "alpha": (lo, hi) rad, "gamma": ... rad, "Q": ... rad/s}``
+    (e.g. :data:`TRIMMABLE_ENVELOPE`)."""
     tp = trim(veh, FlightCondition(mach=mach_r, qbar=qbar))
     a_star = {g: float(trim(veh, FlightCondition(mach=mach_r, qbar=qbar, gamma=math.radians(g))).x.alpha)
               for g in gamma_r_deg}
-    axes = [np.linspace(*ENVELOPE[k], n) for k in ("mach", "alpha", "gamma", "Q")]
+    env = dict(ENVELOPE)
+    env.update(envelope or {})
+    unknown = set(env) - set(ENVELOPE)
+    if unknown:
+        raise ValueError(f"condition_grid: unknown envelope axes {sorted(unknown)}; use {sorted(ENVELOPE)}.")
+    axes = [np.linspace(*env[k], n) for k in ("mach", "alpha", "gamma", "Q")]
     rows = [(M, a, g, q, math.radians(gr), a_star[gr])
             for M, a, g, q in itertools.product(*axes) for gr in gamma_r_deg]
     arr = np.asarray(rows, dtype=float)

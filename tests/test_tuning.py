@@ -1,0 +1,192 @@
+"""Gain tuning (hsvjax.tuning): parametrisation, CVaR, objective gradients against finite
+differences, reproducibility by key, random-search baseline, and CVaR vs mean tuning on a held-out
+ensemble."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hsvjax as hj
+from hsvjax import analysis as an
+from hsvjax import tuning as tu
+from hsvjax.controllers import Hierarchical
+
+
+@pytest.fixture(scope="module")
+def veh3():
+    return hj.presets.three_mode()
+
+
+@pytest.fixture(scope="module")
+def lyap_problem(veh3):
+    grid = an.condition_grid(veh3, n=2)
+    ctrl = Hierarchical.original(veh3)
+    space = tu.hierarchical_space(ctrl)
+    return tu.Problem(space, ctrl, tu.LyapunovObjective(veh3, grid))
+
+
+def test_gain_space_bounds_and_roundtrip():
+    apply = lambda c, g: g
+    space = tu.GainSpace(dict(a=0.3, b=2.0, c=-1.5, d=jnp.array([1.0, 5.0])),
+                         dict(a=(0.0, 1.0), b=(0.5, math.inf), d=(0.1, 10.0)), apply)
+    p = space.params()
+    g = space.gains(p)
+    for k in "abcd":
+        np.testing.assert_allclose(g[k], space.initial[k], rtol=1e-12)
+    # any unconstrained value maps inside the bounds
+    z = {k: jnp.full(jnp.shape(v), s) for (k, v), s in zip(p.items(), (-40.0, 40.0, 1e3, -40.0))}
+    g = space.gains(z)
+    assert 0.0 <= float(g["a"]) <= 1.0 and float(g["b"]) >= 0.5 and np.all(np.asarray(g["d"]) >= 0.1)
+    assert float(g["c"]) == 1e3  # unbounded: identity
+    with pytest.raises(ValueError, match="outside its bounds"):
+        tu.GainSpace(dict(a=2.0), dict(a=(0.0, 1.0)), apply)
+    with pytest.raises(ValueError, match="not in this space"):
+        tu.GainSpace(dict(a=0.5), dict(a=(0.0, 1.0)), apply, free=("z",))
+    # only free gains move
+    s2 = space.with_free(("a",))
+    assert set(s2.params()) == {"a"}
+    np.testing.assert_allclose(s2.gains({"a": jnp.asarray(0.0)})["b"], 2.0)
+
+
+def test_cvar_is_the_tail_mean_and_its_gradient():
+    rng = np.random.default_rng(0)
+    c = jnp.asarray(rng.normal(size=40))
+    beta = 0.9  # worst 4 of 40
+    worst = np.sort(np.asarray(c))[-4:]
+    # Rockafellar–Uryasev at the quantile: equals the tail mean up to the quantile's interpolation
+    np.testing.assert_allclose(tu.cvar(c, beta), worst.mean(), rtol=0.02)
+    # and it is the minimum over t of t + E[(c - t)+]/(1 - beta), checked on a fine grid
+    ts = np.linspace(-3, 3, 6001)
+    ru = ts + np.mean(np.maximum(np.asarray(c)[None] - ts[:, None], 0.0), axis=1) / (1 - beta)
+    np.testing.assert_allclose(float(tu.cvar(c, beta)), ru.min(), rtol=1e-6, atol=1e-6)
+    g = np.asarray(jax.grad(lambda x: tu.cvar(x, beta))(c))
+    tail = np.asarray(c) > float(jnp.quantile(c, beta))
+    np.testing.assert_allclose(g[tail], 1.0 / (len(c) * (1 - beta)), rtol=1e-12)
+    np.testing.assert_allclose(g[~tail], 0.0, atol=1e-12)
+    np.testing.assert_allclose(tu.cvar(c, 0.0), jnp.mean(c), rtol=1e-12)
+    with pytest.raises(ValueError, match="beta"):
+        tu.cvar(c, 1.0)
+
+
+def test_lyapunov_objective_gradient_matches_finite_differences(lyap_problem):
+    prob = lyap_problem
+    p0 = prob.space.params()
+    loss = jax.jit(prob.loss)
+    g = jax.jit(jax.grad(prob.loss))(p0)
+    for k in prob.space.free:
+        h = 1e-5
+        up = {**p0, k: p0[k] + h}
+        dn = {**p0, k: p0[k] - h}
+        fd = (float(loss(up)) - float(loss(dn))) / (2 * h)
+        np.testing.assert_allclose(float(g[k]), fd, rtol=1e-4, atol=1e-6 * max(1.0, abs(fd)))
+
+
+def test_tuning_is_reproducible_by_key_and_improves(lyap_problem):
+    prob = lyap_problem
+    kw = dict(steps=6, starts=8, progress=False)
+    a = tu.optimize(prob, key=jax.random.key(5), **kw)
+    b = tu.optimize(prob, key=jax.random.key(5), **kw)
+    c = tu.optimize(prob, key=jax.random.key(6), **kw)
+    assert a.history.cost == b.history.cost
+    assert all(np.array_equal(a.gains[k], b.gains[k]) for k in a.gains)
+    assert a.history.cost[:8] != c.history.cost[:8]  # different random starts
+    assert len(a.history.cost) == 8 + 6 and a.n_evals == 14
+    # best-so-far is monotone and the returned cost is its minimum
+    assert np.all(np.diff(a.history.best_cost) <= 0) and a.cost == min(a.history.cost)
+    assert a.cost <= tu.evaluate(prob, {k: v for k, v in prob.space.initial.items()})
+    # the reported cost is the cost of the returned gains
+    np.testing.assert_allclose(tu.evaluate(prob, a.gains), a.cost, rtol=1e-9)
+    # every gain stays inside Table 4.2
+    for k, (lo, hi) in tu.HIERARCHICAL_RANGES.items():
+        assert lo <= float(a.gains[k]) <= hi
+
+
+def test_random_search_deterministic_and_best(lyap_problem):
+    prob = lyap_problem
+    r1 = tu.random_search(prob, 24, jax.random.key(3), batch=8, progress=False)
+    r2 = tu.random_search(prob, 24, jax.random.key(3), batch=8, progress=False)
+    assert r1.history.cost == r2.history.cost and r1.cost == min(r1.history.cost)
+    np.testing.assert_allclose(tu.evaluate(prob, r1.gains), r1.cost, rtol=1e-9)
+
+
+def test_lbfgs_runs_and_does_not_increase(lyap_problem):
+    res = tu.optimize(lyap_problem, steps=8, method="lbfgs", progress=False)
+    assert res.cost <= res.history.cost[0]
+    with pytest.raises(ValueError, match="fixed objective"):
+        tu.optimize(lyap_problem, method="lbfgs", resample=True)
+
+
+class _PDStepCost(eqx.Module):
+    """A small case with a real risk trade-off: the vehicle's pitch axis as a rigid inertia
+    ``Iyy * theta'' = u`` under PD control ``u = Kp (r - theta) - Kd theta'``; cost = integral of the
+    squared error of a unit step (from the Lyapunov equation) plus a gain penalty. Heavy members
+    track worst, so the CVaR optimum has higher gains than the mean optimum."""
+
+    rho: float = 0.02
+
+    def __call__(self, gains, veh):
+        kp, kd = gains["Kp"], gains["Kd"]
+        inertia = veh.Iyy / 86723.0  # scale of the three_mode preset
+        A = jnp.array([[0.0, 1.0], [-kp / inertia, -kd / inertia]])
+        # A^T P + P A = -C^T C with C = [1, 0]; ISE = P[0, 0] for e(0) = 1, e'(0) = 0
+        eye = jnp.eye(2)
+        P = jnp.linalg.solve(jnp.kron(eye, A.T) + jnp.kron(A.T, eye), -jnp.array([1.0, 0.0, 0.0, 0.0]))
+        return P[0] + self.rho * (kp + kd)
+
+
+def test_cvar_tuning_lowers_the_heldout_tail(veh3):
+    """Mean vs CVaR(0.75) tuning of a PD pitch loop over an Iyy-perturbed ensemble (±40 %): on a
+    held-out ensemble the CVaR-tuned gains have the lower worst quarter (and the mean-tuned gains
+    the lower mean: the trade-off is real, not an artefact of one optimiser run being better)."""
+    sampler = tu.perturbation_sampler(veh3, fields=("Iyy",), rel=0.4)
+    train, held = sampler(jax.random.key(1), 16), sampler(jax.random.key(2), 64)
+    space = tu.GainSpace(dict(Kp=1.0, Kd=1.0), dict(Kp=(1e-3, 1e3), Kd=(1e-3, 1e3)), lambda c, g: g)
+    cost = _PDStepCost()
+    out = {}
+    for risk in ("mean", "cvar"):
+        res = tu.optimize(tu.Problem(space, None, tu.Ensemble(cost, train, risk=risk, beta=0.75)),
+                          steps=300, learning_rate=0.05, key=jax.random.key(0), progress=False, patience=300)
+        c = np.sort(np.asarray(tu.Ensemble(cost, held).costs({k: jnp.asarray(v) for k, v in res.gains.items()})))
+        out[risk] = (c.mean(), c[-16:].mean())
+    print("held-out (mean, worst-quarter mean):", out)
+    assert out["cvar"][1] < out["mean"][1]
+    assert out["mean"][0] < out["cvar"][0]
+
+
+def test_perturbation_sampler_is_order_independent(veh3):
+    s = tu.perturbation_sampler(veh3, fields=("m", "Iyy"), rel=0.05)
+    a = s(jax.random.key(0), 6)
+    b = s(jax.random.key(0), 3)
+    np.testing.assert_array_equal(np.asarray(a.m)[:3], np.asarray(b.m))
+    assert np.all(np.abs(np.asarray(a.m) / float(veh3.m) - 1) <= 0.05)
+    with pytest.raises(ValueError, match="no field"):
+        tu.perturbation_sampler(veh3, fields=("mass",))
+
+
+# --------------------------------------------------------------------------- simulation cost
+@pytest.fixture(scope="module")
+def s2_short(veh3):
+    sc = hj.scenarios.get("fpa_step").with_duration(1.0, n_save=21)
+    ctrl = Hierarchical.new(veh3)
+    cost = tu.SimulationCost(sc, rtol=1e-9, atol=1e-9)
+    return tu.Problem(tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE), ctrl, tu.Nominal(cost, veh3))
+
+
+def test_simulation_cost_gradient_matches_finite_differences(s2_short):
+    prob = s2_short
+    p0 = prob.space.params()
+    vg = jax.jit(jax.value_and_grad(prob.loss))
+    v, g = vg(p0)
+    loss = jax.jit(prob.loss)
+    assert np.isfinite(float(v)) and float(v) > 0
+    for k in ("K2", "K4"):
+        h = 1e-4
+        fd = (float(loss({**p0, k: p0[k] + h})) - float(loss({**p0, k: p0[k] - h}))) / (2 * h)
+        np.testing.assert_allclose(float(g[k]), fd, rtol=2e-3, atol=1e-7)
+    terms = prob.objective.terms(prob.ctrl)
+    assert set(terms) == {"tracking", "effort", "saturation", "flex", "departure"}
+    np.testing.assert_allclose(sum(float(t) for t in terms.values()), float(v), rtol=1e-9)

@@ -1,0 +1,219 @@
+"""Tune a controller's gains by gradient on a closed-loop simulation cost (or seed 001's Lyapunov
+criterion), robustly over a Monte Carlo ensemble of perturbed vehicles.
+
+    python3 tuning/optimize_gains.py                       # default: new hierarchical law on S2
+    python3 tuning/optimize_gains.py --controller original --objective cvar --ensemble 8
+    python3 tuning/optimize_gains.py --controller c1 --scenario parker_climb --duration 100
+    python3 tuning/optimize_gains.py --controller original --objective lyapunov --steps 100 --starts 50
+
+Prints progress and the before/after cost, and writes to ``--out`` (default ``out/tuning``):
+``gains.json`` (before and after), ``history.csv`` (cost, gradient norm, gains, wall time per
+iteration), ``convergence.png`` and ``before_after.png`` (time histories of the scenario on the
+nominal vehicle with hard saturation, before and after).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hsvjax as hj
+from hsvjax import analysis as an
+from hsvjax import tuning as tu
+from hsvjax.controllers import FeedbackLinearization, Hierarchical
+
+
+def build(args, veh):
+    """(controller, gain space, scenario) for the command line."""
+    if args.controller in ("new", "original"):
+        scenario = hj.scenarios.get(args.scenario or "fpa_step")
+        ctrl = Hierarchical.new(veh) if args.controller == "new" else Hierarchical.original(veh)
+        bounds = tu.HIERARCHICAL_RANGES if args.objective == "lyapunov" else tu.HIERARCHICAL_WIDE
+        space = tu.hierarchical_space(ctrl, bounds=bounds)
+    elif args.controller == "c1":
+        scenario = hj.scenarios.get(args.scenario or "parker_climb")
+        ctrl = FeedbackLinearization.from_seed(veh)
+        space = tu.feedback_linearization_space(veh)
+    else:
+        raise SystemExit(f"unknown controller {args.controller!r}; choose new, original or c1.")
+    if args.duration:
+        scenario = scenario.with_duration(args.duration, n_save=int(round(args.duration / scenario.duration
+                                                                          * (scenario.n_save - 1))) + 1)
+    return ctrl, space, scenario
+
+
+def objective(args, veh, scenario, key):
+    """(training objective, held-out objective or None)."""
+    if args.objective == "lyapunov":
+        if args.controller == "c1":
+            raise SystemExit("the Lyapunov criterion is seed 001's, for --controller new/original.")
+        grid = an.condition_grid(veh, n=3)
+        return tu.LyapunovObjective(veh, grid), None
+    cost = tu.SimulationCost(scenario)
+    if args.objective == "nominal" or args.ensemble <= 1:
+        return tu.Nominal(cost, veh), None
+    sampler = tu.perturbation_sampler(veh, rel=args.rel)
+    train = sampler(jax.random.fold_in(key, 1), args.ensemble)
+    held = sampler(jax.random.fold_in(key, 2), max(2 * args.ensemble, 8))
+    risk = "cvar" if args.objective == "cvar" else "mean"
+    return tu.Ensemble(cost, train, risk=risk, beta=args.beta), tu.Ensemble(cost, held, risk=risk, beta=args.beta)
+
+
+def summary_numbers(res: hj.Simulation, scenario):
+    v = np.asarray(res.valid)
+    out = dict(result=hj.SimResult[res.result] or "successful", t_end=float(res.t_end))
+    if scenario.name == "fpa_step":
+        out.update(gamma_end_deg=float(np.degrees(np.asarray(res.gamma)[v][-1])),
+                   alpha_peak_deg=float(np.degrees(np.asarray(res.x.alpha)[v].max())),
+                   de_peak_deg=float(np.degrees(np.abs(np.asarray(res.u.delta_e)[v]).max())))
+    else:
+        out.update(V_err_max=float(np.abs(np.asarray(res.x.V - res.ref.V)[v]).max()),
+                   gamma_err_max_deg=float(np.degrees(np.abs(np.asarray(res.gamma - res.ref.gamma)[v]).max())))
+    return out
+
+
+def plot_before_after(before, after, scenario, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("γ (deg)", lambda r: np.degrees(np.asarray(r.gamma)), lambda r: np.degrees(np.asarray(r.ref.gamma))),
+              ("Mach", lambda r: np.asarray(r.mach), lambda r: np.asarray(r.ref.mach)),
+              ("V (ft/s)", lambda r: np.asarray(r.x.V), lambda r: np.asarray(r.ref.V)),
+              ("α (deg)", lambda r: np.degrees(np.asarray(r.x.alpha)), None),
+              ("δe actual (deg)", lambda r: np.degrees(np.asarray(r.u.delta_e)), None),
+              ("Φ actual", lambda r: np.asarray(r.u.Phi), None)]
+    if scenario.name == "fpa_step":
+        panels.pop(2)
+        panels.insert(3, ("Q (deg/s)", lambda r: np.degrees(np.asarray(r.x.Q)), None))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    for (name, f, fr), ax in zip(panels, axes.flat):
+        for r, lab, c in ((before, "before", "C3"), (after, "after", "C0")):
+            v = np.asarray(r.valid)
+            ax.plot(np.asarray(r.ts), np.where(v, f(r), np.nan), color=c, label=lab)
+        if fr is not None:
+            ax.plot(np.asarray(after.ts), fr(after), "k--", lw=0.8, label="reference")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{scenario.name}: nominal vehicle, hard saturation, before and after tuning")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_convergence(result, path, n_starts=0):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    h = result.history
+    ax.plot(np.arange(len(h.cost)), h.cost, ".", color="0.6", label="cost per evaluation")
+    ax.plot(np.arange(len(h.cost)), h.best_cost, "-", color="C0", label="best so far")
+    if n_starts:
+        ax.axvline(n_starts - 0.5, color="0.3", ls=":", label="random starts | gradient steps")
+    ax.set_xlabel("evaluation")
+    ax.set_ylabel("cost")
+    ax.set_yscale("log" if min(h.cost) > 0 else "linear")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", default="new", help="new | original (seed 001) | c1 (seed 000)")
+    p.add_argument("--scenario", default=None, help="fpa_step (default for new/original) | parker_climb (c1)")
+    p.add_argument("--duration", type=float, default=None, help="shorten/lengthen the scenario (s)")
+    p.add_argument("--objective", default="mean", help="mean | cvar | nominal | lyapunov")
+    p.add_argument("--ensemble", type=int, default=3, help="number of perturbed training vehicles")
+    p.add_argument("--rel", type=float, default=0.05, help="perturbation (fraction) of m, Iyy, CM_alpha, CL_alpha, CL_de, CD_0")
+    p.add_argument("--beta", type=float, default=0.75, help="CVaR level")
+    p.add_argument("--steps", type=int, default=15, help="optimiser iterations (the budget)")
+    p.add_argument("--starts", type=int, default=0, help="random starting samples before the gradient steps")
+    p.add_argument("--method", default="adam", help="adam | lbfgs")
+    p.add_argument("--lr", type=float, default=0.15, help="Adam learning rate (unconstrained parameters)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/tuning")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+
+    hj.enable_x64()
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+    key = jax.random.key(args.seed)
+    preset = "parker2007" if args.controller == "c1" else "three_mode"
+    veh = hj.presets.get(preset)
+    ctrl, space, scenario = build(args, veh)
+    obj, held = objective(args, veh, scenario, key)
+    problem = tu.Problem(space, ctrl, obj)
+    print(f"Tuning {args.controller} on {scenario.name} ({scenario.duration:g} s, {preset}); objective "
+          f"{args.objective}" + (f" over {args.ensemble} vehicles (±{100 * args.rel:g} %)" if held is not None else "")
+          + f"; free gains {', '.join(space.free)}; {args.method}, {args.steps} steps.", flush=True)
+
+    t0 = time.perf_counter()
+    res = tu.optimize(problem, steps=args.steps, method=args.method, learning_rate=args.lr, key=key,
+                      starts=args.starts, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    before = {k: np.asarray(v) for k, v in space.initial.items()}
+    print(f"\ncost {res.initial_cost:.5g} (starting gains) -> {res.cost:.5g} (tuned) in {len(res.history.cost)} "
+          f"evaluations, {wall:.0f} s (stopped: {res.stopped})")
+    fmt = lambda g: ", ".join(f"{k}={np.array2string(np.asarray(v), precision=4)}" for k, v in g.items())
+    print("  before:", fmt(before))
+    print("  after: ", fmt(res.gains))
+    report = dict(controller=args.controller, scenario=scenario.name, duration=scenario.duration,
+                  objective=args.objective, ensemble=args.ensemble, rel=args.rel, beta=args.beta,
+                  seed=args.seed, method=args.method, steps=args.steps,
+                  cost_before=res.initial_cost, cost_after=res.cost, wall_s=wall,
+                  gains_before={k: v.tolist() for k, v in before.items()},
+                  gains_after={k: np.asarray(v).tolist() for k, v in res.gains.items()})
+    if held is not None:
+        hp = tu.Problem(space, ctrl, held)
+        hb, ha = tu.evaluate(hp, before), tu.evaluate(hp, res.gains)
+        print(f"  held-out ensemble ({held.vehicles.m.shape[0]} vehicles): {hb:.5g} -> {ha:.5g}")
+        report.update(heldout_before=hb, heldout_after=ha)
+    if args.objective == "lyapunov":
+        for lab, g in (("before", before), ("after", res.gains)):
+            c = obj.report(space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()}))
+            print(f"  criterion {lab}: mean V' = {float(c.mean):.4g}, violations {int(c.violations)} "
+                  f"(V'>=0 {int(c.n_vdot)}, |de|>20 deg {int(c.n_delta_e)}, alpha_r>10 deg {int(c.n_alpha_r)})")
+    else:
+        sims = {}
+        for lab, g in (("before", before), ("after", res.gains)):
+            c = space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()})
+            sims[lab] = hj.simulate(veh, c, scenario)  # hard saturation, nominal vehicle
+            n = summary_numbers(sims[lab], scenario)
+            report[f"nominal_{lab}"] = n
+            print(f"  nominal vehicle, hard saturation, {lab}: " + ", ".join(
+                f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in n.items()))
+    os.makedirs(args.out, exist_ok=True)
+    res.save(args.out)
+    with open(os.path.join(args.out, "report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    plot_convergence(res, os.path.join(args.out, "convergence.png"), args.starts)
+    if args.objective != "lyapunov":
+        plot_before_after(sims["before"], sims["after"], scenario, os.path.join(args.out, "before_after.png"))
+    print(f"\nwrote {args.out}/gains.json, history.csv, report.json, convergence.png"
+          + ("" if args.objective == "lyapunov" else ", before_after.png"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
