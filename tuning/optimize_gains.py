@@ -187,8 +187,15 @@ def main(argv=None):
     if held is not None:
         hp = tu.Problem(space, ctrl, held)
         hb, ha = tu.evaluate(hp, before), tu.evaluate(hp, res.gains)
-        print(f"  held-out ensemble ({held.vehicles.m.shape[0]} vehicles): {hb:.5g} -> {ha:.5g}")
+        n_held = held.vehicles.m.shape[0]
+        print(f"  held-out ensemble ({n_held} vehicles): cost {hb:.5g} -> {ha:.5g}")
         report.update(heldout_before=hb, heldout_after=ha)
+        for lab, g in (("before", before), ("after", res.gains)):
+            c = space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()})
+            ens = hj.simulate_ensemble(held.vehicles, c, scenario)  # hard saturation
+            ok = np.asarray(ens.ok)
+            report[f"heldout_departed_{lab}"] = int((~ok).sum())
+            print(f"    {lab}: {int((~ok).sum())} of {n_held} held-out vehicles depart (hard saturation)")
     if args.objective == "lyapunov":
         for lab, g in (("before", before), ("after", res.gains)):
             c = obj.report(space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()}))

@@ -1,0 +1,223 @@
+"""Fair comparison of gradient-based tuning against seed 001-style random search.
+
+    python3 tuning/compare_random_search.py                       # all cases, 3 seeds
+    python3 tuning/compare_random_search.py --cases s2-new --seeds 5 --budget-scale 2
+
+Same controller, objective and training ensemble for both methods (per seed a fresh training
+ensemble; both methods see the same one). The budget is counted in *evaluation equivalents*: one
+random sample is one objective evaluation; one gradient step costs its measured wall time divided
+by the measured wall time of one (jitted) objective evaluation. The final gains of every run are
+validated on a held-out ensemble (for the Lyapunov criterion: a finer condition grid). Writes
+``results.json``, ``table.md`` and ``convergence.png`` to ``--out`` (default ``out/compare``).
+
+Cases:
+  lyapunov-original  seed 001's original law, K1..K4 on its Lyapunov criterion (smooth penalties),
+                     Table 4.2 ranges (how the seed chose its gains); gradient = 5 % random starts
+                     then Adam (the criterion is multimodal).
+  s2-new, s2-original  seed 001's laws on S2's simulation cost, ensemble mean over ±5 % vehicles,
+                     wider gain ranges than Table 4.2; gradient = Adam from the seed's gains.
+  s1-c1              seed 000's C1 on S1 (first ``--s1-duration`` s) through its LQR weights
+                     (log-scaled, differentiable Riccati), ±5 % ensemble.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import numpy as np
+
+import hsvjax as hj
+from hsvjax import analysis as an
+from hsvjax import tuning as tu
+from hsvjax.controllers import FeedbackLinearization, Hierarchical
+
+CASES = ("lyapunov-original", "s2-new", "s2-original", "s1-c1")
+
+
+def setup(case, args, seed):
+    """(problem, validation problem, gradient options, random-search batch) for one case and seed."""
+    key = jax.random.key(seed)
+    held_key = jax.random.key(10_000)
+    if case == "lyapunov-original":
+        veh = hj.presets.three_mode()
+        ctrl = Hierarchical.original(veh)
+        space = tu.hierarchical_space(ctrl)
+        prob = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 3)))
+        val = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 4)))
+        return prob, val, dict(starts_frac=0.05, lr=0.1), 100
+    if case in ("s2-new", "s2-original"):
+        veh = hj.presets.three_mode()
+        sc = hj.scenarios.get("fpa_step")
+        ctrl = Hierarchical.new(veh) if case == "s2-new" else Hierarchical.original(veh)
+        space = tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE)
+        n = args.ensemble
+    elif case == "s1-c1":
+        veh = hj.presets.parker2007()
+        sc = hj.scenarios.get("parker_climb").with_duration(args.s1_duration, n_save=int(args.s1_duration) + 1)
+        ctrl = FeedbackLinearization.from_seed(veh)
+        space = tu.feedback_linearization_space(veh)
+        n = max(2, args.ensemble - 1)
+    else:
+        raise SystemExit(f"unknown case {case!r}; choose from {CASES}.")
+    sampler = tu.perturbation_sampler(veh, rel=0.05)
+    cost = tu.SimulationCost(sc)
+    prob = tu.Problem(space, ctrl, tu.Ensemble(cost, sampler(jax.random.fold_in(key, 1), n)))
+    val = tu.Problem(space, ctrl, tu.Ensemble(cost, sampler(held_key, args.held_out)))
+    return prob, val, dict(starts_frac=0.0, lr=0.15), 4
+
+
+_GRIDS = {}
+
+
+def _grid(veh, n):
+    if n not in _GRIDS:
+        _GRIDS[n] = an.condition_grid(veh, n=n)
+    return _GRIDS[n]
+
+
+def measure_costs(prob, lr):
+    """(seconds per objective evaluation, seconds per gradient step), after compilation."""
+    g0 = {k: np.asarray(v) for k, v in prob.space.initial.items()}
+    tu.evaluate(prob, g0)
+    t_fwd = []
+    for _ in range(3):
+        t = time.perf_counter()
+        tu.evaluate(prob, g0)
+        t_fwd.append(time.perf_counter() - t)
+    r = tu.optimize(prob, steps=4, learning_rate=lr, progress=False, patience=100)
+    return statistics.median(t_fwd), statistics.median(r.history.wall[1:])
+
+
+def best_at(units, best, frac_budget):
+    """Best cost reached within a budget (evaluation equivalents)."""
+    ok = units <= frac_budget + 1e-9
+    return float(np.min(best[ok])) if np.any(ok) else float("nan")
+
+
+def run_case(case, args):
+    prob0, _, opts, batch = setup(case, args, 0)
+    t_fwd, t_grad = measure_costs(prob0, opts["lr"])
+    ratio = t_grad / t_fwd
+    budget = int(round(args.budget_scale * dict(zip(CASES, (600, 60, 60, 30)))[case]))
+    starts = int(round(opts["starts_frac"] * budget))
+    steps = max(1, int((budget - starts) // ratio))
+    print(f"\n== {case}: one evaluation {t_fwd:.3g} s, one gradient step {t_grad:.3g} s "
+          f"(= {ratio:.2f} evaluations); budget {budget} evaluations -> random search {budget} samples, "
+          f"gradient {starts} random starts + {steps} Adam steps", flush=True)
+    runs = []
+    for seed in range(args.seeds):
+        prob, val, opts, batch = setup(case, args, seed)
+        key = jax.random.key(100 + seed)
+        t = time.perf_counter()
+        rs = tu.random_search(prob, budget, key, batch=batch, progress=not args.no_progress)
+        t_rs = time.perf_counter() - t
+        t = time.perf_counter()
+        gd = tu.optimize(prob, steps=steps, starts=starts, learning_rate=opts["lr"], key=key,
+                         progress=not args.no_progress, patience=10**6)
+        t_gd = time.perf_counter() - t
+        u_rs = np.arange(1, budget + 1, dtype=float)
+        u_gd = np.concatenate([np.arange(1, starts + 1, dtype=float), starts + ratio * np.arange(1, len(gd.history.cost) - starts + 1)])
+        row = dict(seed=seed)
+        for name, res, u, wall in (("random", rs, u_rs, t_rs), ("gradient", gd, u_gd, t_gd)):
+            b = np.asarray(res.history.best_cost)
+            row[name] = dict(units=u.tolist(), best=b.tolist(), wall=wall, gains={k: np.asarray(v).tolist() for k, v in res.gains.items()},
+                             best_10=best_at(u, b, 0.1 * budget), best_50=best_at(u, b, 0.5 * budget),
+                             best_100=best_at(u, b, budget), validated=tu.evaluate(val, res.gains))
+        print(f"  seed {seed}: random best {row['random']['best_100']:.5g} (validated {row['random']['validated']:.5g}, "
+              f"{t_rs:.0f} s) | gradient best {row['gradient']['best_100']:.5g} at 10 % {row['gradient']['best_10']:.5g} "
+              f"(validated {row['gradient']['validated']:.5g}, {t_gd:.0f} s)", flush=True)
+        runs.append(row)
+    # starting point (the seed's gains) for reference
+    g0 = {k: np.asarray(v) for k, v in prob0.space.initial.items()}
+    return dict(case=case, budget=budget, ratio=ratio, t_fwd=t_fwd, t_grad=t_grad, starts=starts, steps=steps,
+                initial=tu.evaluate(prob0, g0), runs=runs)
+
+
+def med(xs):
+    return statistics.median(xs)
+
+
+def table(results):
+    lines = ["| case | method | best @10 % | best @50 % | best @100 % | validated (held-out) | wall (s) | gradient @10 % ≤ random @100 %? | validated lower? |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        for m in ("random", "gradient"):
+            v = lambda k: med([run[m][k] for run in r["runs"]])
+            rng = lambda k: (min(run[m][k] for run in r["runs"]), max(run[m][k] for run in r["runs"]))
+            check1 = check2 = ""
+            if m == "gradient":
+                check1 = "yes" if v("best_10") <= med([run["random"]["best_100"] for run in r["runs"]]) else "no"
+                check2 = "yes" if v("validated") < med([run["random"]["validated"] for run in r["runs"]]) else "no"
+            lo, hi = rng("validated")
+            lines.append(f"| {r['case']} | {m} | {v('best_10'):.4g} | {v('best_50'):.4g} | {v('best_100'):.4g} | "
+                         f"{v('validated'):.4g} ({lo:.4g}–{hi:.4g}) | {v('wall'):.0f} | {check1} | {check2} |")
+    return "\n".join(lines)
+
+
+def plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        grid = np.linspace(1, r["budget"], 200)
+        for m, c in (("random", "C3"), ("gradient", "C0")):
+            curves = []
+            for run in r["runs"]:
+                u, b = np.asarray(run[m]["units"]), np.asarray(run[m]["best"])
+                idx = np.searchsorted(u, grid, side="right") - 1
+                curves.append(np.where(idx >= 0, b[np.clip(idx, 0, None)], np.nan))
+            curves = np.asarray(curves)
+            ax.plot(grid, np.nanmedian(curves, 0), color=c, label=f"{m} (median of {len(curves)})")
+            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=c, alpha=0.2)
+        ax.axhline(r["initial"], color="0.4", ls=":", label="seed's gains")
+        ax.set_title(r["case"])
+        ax.set_xlabel("budget used (objective-evaluation equivalents)")
+        ax.set_ylabel("best cost so far")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--budget-scale", type=float, default=1.0)
+    p.add_argument("--ensemble", type=int, default=3, help="training vehicles (S2 cases; S1 uses one fewer)")
+    p.add_argument("--held-out", type=int, default=8, help="held-out validation vehicles")
+    p.add_argument("--s1-duration", type=float, default=100.0)
+    p.add_argument("--out", default="out/compare")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    hj.enable_x64()
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    os.makedirs(args.out, exist_ok=True)
+    results = []
+    for case in args.cases.split(","):
+        results.append(run_case(case.strip(), args))
+        with open(os.path.join(args.out, "results.json"), "w") as f:
+            json.dump(results, f)
+        with open(os.path.join(args.out, "table.md"), "w") as f:
+            f.write(table(results) + "\n")
+        plot(results, os.path.join(args.out, "convergence.png"))
+    print("\n" + table(results))
+    print(f"\nwrote {args.out}/results.json, table.md, convergence.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
