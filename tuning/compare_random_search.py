@@ -104,9 +104,11 @@ def run_case(case, args):
     prob0, _, opts, batch = setup(case, args, 0)
     t_fwd, t_grad = measure_costs(prob0, opts["lr"])
     ratio = t_grad / t_fwd
-    budget = int(round(args.budget_scale * dict(zip(CASES, (600, 60, 60, 30)))[case]))
+    budget = int(round(args.budget_scale * dict(zip(CASES, (600, 600, 600, 300)))[case]))
     starts = int(round(opts["starts_frac"] * budget))
-    steps = max(1, int((budget - starts) // ratio))
+    # plan 1.5x the steps the measured ratio allows; the accounting below truncates at the budget
+    # using the step costs measured during the run (they change with the gains)
+    steps = max(1, int(1.5 * (budget - starts) // ratio))
     print(f"\n== {case}: one evaluation {t_fwd:.3g} s, one gradient step {t_grad:.3g} s "
           f"(= {ratio:.2f} evaluations); budget {budget} evaluations -> random search {budget} samples, "
           f"gradient {starts} random starts + {steps} Adam steps", flush=True)
@@ -122,13 +124,23 @@ def run_case(case, args):
                          progress=not args.no_progress, patience=10**6)
         t_gd = time.perf_counter() - t
         u_rs = np.arange(1, budget + 1, dtype=float)
-        u_gd = np.concatenate([np.arange(1, starts + 1, dtype=float), starts + ratio * np.arange(1, len(gd.history.cost) - starts + 1)])
-        row = dict(seed=seed)
+        # gradient steps cost their walls measured during the run (the first, which includes
+        # compilation, replaced by the median of the others)
+        in_run = lambda w: np.cumsum(np.where(np.arange(len(w)) == 0, np.median(w[1:]) if len(w) > 1 else w, w)) / t_fwd
+        w_gd = np.asarray(gd.history.wall[starts:])
+        ratio_run = float(np.median(w_gd[1:]) / t_fwd) if len(w_gd) > 1 else float("nan")
+        # random samples count one evaluation each; gradient steps their measured cost in this run
+        u_gd = np.concatenate([np.arange(1, starts + 1, dtype=float), starts + in_run(w_gd)])
+        row = dict(seed=seed, ratio_in_run=ratio_run)
         for name, res, u, wall in (("random", rs, u_rs, t_rs), ("gradient", gd, u_gd, t_gd)):
             b = np.asarray(res.history.best_cost)
-            row[name] = dict(units=u.tolist(), best=b.tolist(), wall=wall, gains={k: np.asarray(v).tolist() for k, v in res.gains.items()},
+            c = np.where(u <= budget + 1e-9, np.asarray(res.history.cost), np.inf)
+            gains = res.history.gains[int(np.argmin(c))]  # best within the budget
+            row[name] = dict(units=u.tolist(), best=b.tolist(), wall=wall, gains={k: np.asarray(v).tolist() for k, v in gains.items()},
                              best_10=best_at(u, b, 0.1 * budget), best_50=best_at(u, b, 0.5 * budget),
-                             best_100=best_at(u, b, budget), validated=tu.evaluate(val, res.gains))
+                             best_100=best_at(u, b, budget), validated=tu.evaluate(val, gains))
+        print(f"  seed {seed}: gradient step cost during the run {ratio_run:.2f} evaluations;"
+              f" random search {np.median(rs.history.wall) / t_fwd:.2f} evaluations per sample (batched)")
         print(f"  seed {seed}: random best {row['random']['best_100']:.5g} (validated {row['random']['validated']:.5g}, "
               f"{t_rs:.0f} s) | gradient best {row['gradient']['best_100']:.5g} at 10 % {row['gradient']['best_10']:.5g} "
               f"(validated {row['gradient']['validated']:.5g}, {t_gd:.0f} s)", flush=True)
@@ -199,6 +211,7 @@ def main(argv=None):
     p.add_argument("--held-out", type=int, default=8, help="held-out validation vehicles")
     p.add_argument("--s1-duration", type=float, default=100.0)
     p.add_argument("--out", default="out/compare")
+    p.add_argument("--merge", default=None, help="results.json of an earlier run to include in the table and plot")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     hj.enable_x64()
@@ -207,6 +220,9 @@ def main(argv=None):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     os.makedirs(args.out, exist_ok=True)
     results = []
+    if args.merge:
+        with open(args.merge) as f:
+            results = json.load(f)
     for case in args.cases.split(","):
         results.append(run_case(case.strip(), args))
         with open(os.path.join(args.out, "results.json"), "w") as f:
