@@ -45,3 +45,13 @@ def parker_trim(parker, nominal_condition):
 @pytest.fixture(scope="session")
 def three_trim(three, nominal_condition):
     return hj.trim(three, nominal_condition)
+
+
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist's ``--dist loadgroup``: keep each test file on one worker (its module
+    fixtures compile once) but give every notebook its own group, so the notebooks, the slowest
+    tests, spread over the workers."""
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        group = item.nodeid if path.endswith("test_notebooks.py") else path
+        item.add_marker(pytest.mark.xdist_group(group))

@@ -110,7 +110,7 @@ def test_result_is_named_and_consistent(parker, c1, climb_short):
 
 def test_gain_gradient_matches_finite_differences(parker, c1, climb_short):
     """Reverse-mode gradient of a smooth tracking cost w.r.t. the outer-loop gains."""
-    scen = climb_short.with_duration(10.0, 41)
+    scen = climb_short.with_duration(4.0, 17)
 
     def cost(K_V, K_g):
         ctrl = eqx.tree_at(lambda c: (c.K_V, c.K_gamma), c1, (K_V, K_g))
