@@ -144,7 +144,7 @@ def main(argv=None):
     p.add_argument("--ensemble", type=int, default=3, help="number of perturbed training vehicles")
     p.add_argument("--rel", type=float, default=0.05, help="perturbation (fraction) of m, Iyy, CM_alpha, CL_alpha, CL_de, CD_0")
     p.add_argument("--beta", type=float, default=0.75, help="CVaR level")
-    p.add_argument("--steps", type=int, default=15, help="optimiser iterations (the budget)")
+    p.add_argument("--steps", type=int, default=60, help="optimiser iterations (the budget)")
     p.add_argument("--starts", type=int, default=0, help="random starting samples before the gradient steps")
     p.add_argument("--method", default="adam", help="adam | lbfgs")
     p.add_argument("--lr", type=float, default=0.15, help="Adam learning rate (unconstrained parameters)")
