@@ -23,6 +23,7 @@ from ._vehicle import FIELDS as FIELDS
 from ._vehicle import Vehicle as Vehicle
 from ._vehicle import deg as deg
 from ._vehicle import describe as describe
+from ._vehicle import enable_compilation_cache as enable_compilation_cache
 from ._vehicle import enable_x64 as enable_x64
 from ._vehicle import load_vehicle as load_vehicle
 from ._vehicle import rad as rad

@@ -112,6 +112,16 @@ def _require_x64():
         )
 
 
+def enable_compilation_cache(path=None, min_compile_time: float = 1.0):
+    """Use JAX's persistent compilation cache (``path``, default ``$JAX_COMPILATION_CACHE_DIR`` or
+    ``.jax_cache`` in the working directory), so repeated runs of a script skip recompilation."""
+    import os
+
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache")
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time))
+
+
 def enable_x64() -> None:
     """Switch JAX to float64. Call once at program start, before any array is created."""
     jax.config.update("jax_enable_x64", True)

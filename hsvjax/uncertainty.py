@@ -216,7 +216,23 @@ class Input(eqx.Module):
         raise NotImplementedError
 
 
-class Param(Input):
+class _OneDraw(Input):
+    """An input that is one scalar draw of ``self.dist`` named ``self.name`` (nominal: the
+    distribution's centre unless ``self.nominal_value`` is given)."""
+
+    @property
+    def names(self):
+        return (self.name,)
+
+    def sample(self, key):
+        return jnp.reshape(self.dist.sample(key), (1,))
+
+    def nominal(self):
+        c = self.dist.center if self.nominal_value is None else self.nominal_value
+        return jnp.reshape(jnp.asarray(c, dtype=jnp.float64), (1,))
+
+
+class Param(_OneDraw):
     """One uncertain input put into ``fields`` of the vehicle (``how``: "scale", "set", "add")."""
 
     name: str = eqx.field(static=True)
@@ -230,17 +246,6 @@ class Param(Input):
         if self.how not in ("scale", "set", "add"):
             raise ValueError(f"Param {self.name!r}: how must be 'scale', 'set' or 'add', got {self.how!r}.")
         _resolve_fields(self.fields or (self.name,))
-
-    @property
-    def names(self):
-        return (self.name,)
-
-    def sample(self, key):
-        return jnp.reshape(self.dist.sample(key), (1,))
-
-    def nominal(self):
-        c = self.dist.center if self.nominal_value is None else self.nominal_value
-        return jnp.reshape(jnp.asarray(c, dtype=jnp.float64), (1,))
 
     def apply(self, veh, values, base):
         for name, idx in _resolve_fields(self.fields or (self.name,)):
@@ -308,7 +313,7 @@ class CorrelatedNormal(Input):
                 "description": self.description}
 
 
-class Derived(Input):
+class Derived(_OneDraw):
     """An input whose value is mapped onto the vehicle by ``fn(vehicle, value, base) -> vehicle``
     (``base`` is the unperturbed vehicle the sweep started from). ``fn`` should be a module-level
     function (its qualified name goes into the sweep's manifest; Dask pickles it by reference)."""
@@ -318,17 +323,6 @@ class Derived(Input):
     fn: object = eqx.field(static=True)
     nominal_value: float | None = eqx.field(static=True, default=None)
     description: str = eqx.field(static=True, default="")
-
-    @property
-    def names(self):
-        return (self.name,)
-
-    def sample(self, key):
-        return jnp.reshape(self.dist.sample(key), (1,))
-
-    def nominal(self):
-        c = self.dist.center if self.nominal_value is None else self.nominal_value
-        return jnp.reshape(jnp.asarray(c, dtype=jnp.float64), (1,))
 
     def apply(self, veh, values, base):
         return self.fn(veh, values[0], base)

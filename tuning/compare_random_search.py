@@ -215,9 +215,8 @@ def main(argv=None):
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     hj.enable_x64()
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    hj.enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                                                os.path.join(os.path.dirname(__file__), "..", ".jax_cache")))
     os.makedirs(args.out, exist_ok=True)
     results = []
     if args.merge:

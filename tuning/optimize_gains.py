@@ -154,9 +154,8 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     hj.enable_x64()
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    hj.enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                                                os.path.join(os.path.dirname(__file__), "..", ".jax_cache")))
 
     key = jax.random.key(args.seed)
     preset = "parker2007" if args.controller == "c1" else "three_mode"
