@@ -49,6 +49,11 @@ class State(eqx.Module):
         return State(self.h, self.V, self.alpha, self.theta, self.Q, self.eta, self.eta_dot)
 
 
+STATE_FIELDS = tuple(State.__dataclass_fields__)
+"""The state's field names in declaration order (the order of ``ravel_pytree`` and of every
+linearization's states)."""
+
+
 class Inputs(eqx.Module):
     """Plant inputs: fuel equivalence ratio, elevator (rad), optional independent canard (rad)."""
 
@@ -124,19 +129,7 @@ def typical_scale(name: str, default: float = 1.0) -> float:
 def state_names(x: State) -> tuple[str, ...]:
     """Names of the entries of the flattened state, in ``jax.flatten_util.ravel_pytree`` order."""
     names = []
-    for field in (
-        "h",
-        "V",
-        "alpha",
-        "theta",
-        "Q",
-        "eta",
-        "eta_dot",
-        "Phi",
-        "Phi_dot",
-        "delta_e",
-        "delta_c",
-    ):
+    for field in STATE_FIELDS:
         v = getattr(x, field)
         if v is None:
             continue

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from . import atmosphere
+from . import _linalg, atmosphere
 from ._dynamics import Inputs, dynamics, state_names, typical_scale
 from ._linearize import Linearization
 from ._trim import TrimPoint, trim
@@ -100,7 +100,7 @@ def _response_core(A, B, C, D, sx, omega):
     eye = jnp.eye(n, dtype=complex)
 
     def one(w):
-        X = jnp.linalg.solve(1j * w * eye - A, B.astype(complex))
+        X = _linalg.solve(1j * w * eye - A, B.astype(complex))
         return C @ X + D
 
     return jax.vmap(one)(omega)
@@ -165,7 +165,7 @@ def evaluate(sys, s):
     A, B, C, D = _as_linear(sys, "evaluate")
     sx = _state_scale(sys)
     A = A * (sx[None, :] / sx[:, None])
-    X = jnp.linalg.solve(s * jnp.eye(A.shape[-1]) - A, (B / sx[:, None]).astype(complex))
+    X = _linalg.solve(s * jnp.eye(A.shape[-1]) - A, (B / sx[:, None]).astype(complex))
     return (C * sx[None, :]) @ X + D
 
 

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _linalg
 from ._frequency import (
     _as_linear,
     _batched,
@@ -118,7 +119,7 @@ def _siso_fn(A, B, C, D, sx):
     eye = jnp.eye(A.shape[-1])
 
     def L(w):
-        return C @ jnp.linalg.solve(1j * w * eye - A, B) + D[0, 0]
+        return C @ _linalg.solve(1j * w * eye - A, B[:, None])[:, 0] + D[0, 0]
 
     return L
 

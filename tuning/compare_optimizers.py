@@ -14,9 +14,10 @@ inertia and the main aerodynamic coefficients; fresh per seed), each vehicle lin
 trim and closed with the schedule interpolated at that point. Costs in closed form (Lyapunov), no
 simulation -- the point is how the optimisers scale with the number of gains.
 
-Budget in evaluation equivalents measured during the run, as in ``compare_random_search.py``: a
-random sample or a CMA-ES candidate is one evaluation; a gradient step costs its measured wall time
-over the measured time of one jitted evaluation. The best gains within the budget of every run are
+Budget in evaluation equivalents: a random sample or a CMA-ES candidate is one evaluation; a
+gradient step is charged the cost of the jitted ``value_and_grad`` over the jitted evaluation,
+measured before the runs as the median ratio of 15 alternating timings (load from other jobs slows
+both members of a pair alike; in-run wall times on a shared machine did not stay comparable). The best gains within the budget of every run are
 validated on one held-out ensemble. CMA-ES is the ``cma`` package (``pip install cma``), run on the
 same unconstrained parameters the gradient moves (``sigma0`` 1 on the logits). Writes
 ``results.json``, ``table.md`` and ``convergence.png`` to ``--out`` (default ``out/compare_optimizers``).
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -156,6 +158,35 @@ def cma_es(prob, budget, seed, loss):
     return costs, best, gains, time.perf_counter() - t0
 
 
+def calibrate(prob, loss_j, arrays, pairs: int = 15):
+    """(one evaluation's wall, a gradient step's cost in evaluations).
+
+    The gradient (``value_and_grad`` in the mode the runs use, jitted as the optimiser's step) and
+    the evaluation are timed in alternation, ``pairs`` times after compilation, and the ratio is the
+    median of the per-pair ratios: load from other jobs slows both members of a pair alike, so the
+    ratio stays steady on a shared machine where in-run wall times do not.
+    """
+    p0 = prob.space.params()
+    static = eqx.partition(prob, eqx.is_array)[1]
+
+    @eqx.filter_jit
+    def vg(p, a):
+        return tu.value_and_grad(eqx.combine(a, static), p, gradient=GRADIENT)
+
+    jax.block_until_ready(loss_j(p0, arrays))
+    jax.block_until_ready(vg(p0, arrays))
+    t_e, r = [], []
+    for _ in range(pairs):
+        t = time.perf_counter()
+        jax.block_until_ready(loss_j(p0, arrays))
+        te = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(vg(p0, arrays))
+        r.append((time.perf_counter() - t) / te)
+        t_e.append(te)
+    return statistics.median(t_e), statistics.median(r)
+
+
 def best_at(units, best, frac_budget):
     ok = units <= frac_budget + 1e-9
     return float(np.min(best[ok])) if np.any(ok) else float("nan")
@@ -166,21 +197,11 @@ def run_size(setup, size, args):
     arrays, static = eqx.partition(prob0, eqx.is_array)
     loss_j = eqx.filter_jit(lambda p, a: eqx.combine(a, static).loss(p))
     p0 = prob0.space.params()
-    jax.block_until_ready(loss_j(p0, arrays))
-    t_fwd = []
-    for _ in range(5):
-        t = time.perf_counter()
-        jax.block_until_ready(loss_j(p0, arrays))
-        t_fwd.append(time.perf_counter() - t)
-    # the minimum: on a shared machine the other timings only add other people's load. It makes
-    # every gradient step count more evaluations (in-run step walls include any load), so the
-    # accounting errs against the gradient.
-    t_fwd = min(t_fwd)
+    t_fwd, ratio = calibrate(prob0, loss_j, arrays)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
-    r = tu.optimize(prob0, opt, steps=4, progress=False, patience=100, gradient=GRADIENT)
-    ratio = statistics.median(r.history.wall[1:]) / t_fwd
     budget = int(round(args.budget_scale * BUDGET[size]))
-    steps = max(2, min(budget, int(1.5 * budget / ratio)))
+    # every gradient step is charged `ratio` evaluations, so the budget holds budget / ratio steps
+    steps = max(2, math.ceil(budget / ratio))
     n_par = sum(int(np.size(v)) for v in p0.values())
     print(
         f"\n== size {size} ({n_par} free parameters, {prob0.ctrl.n_points} design points): one evaluation "
@@ -204,9 +225,7 @@ def run_size(setup, size, args):
             prob, opt, steps=steps, key=key, progress=False, patience=10**6, gradient=GRADIENT
         )
         t_gd = time.perf_counter() - t
-        w = np.asarray(gd.history.wall)
-        w = np.where(np.arange(len(w)) == 0, np.median(w[1:]) if len(w) > 1 else w, w)
-        u_gd = np.cumsum(w) / t_fwd
+        u_gd = ratio * np.arange(1, len(gd.history.cost) + 1, dtype=float)
         # CMA-ES
         if not args.no_cma:
             c_costs, c_best, c_x, t_cm = cma_es(prob, budget, seed, loss)

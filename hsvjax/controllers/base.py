@@ -20,21 +20,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._dynamics import Inputs, State
+from .._dynamics import STATE_FIELDS, Inputs, State
 
-ALL_MEASUREMENTS = (
-    "h",
-    "V",
-    "alpha",
-    "theta",
-    "Q",
-    "eta",
-    "eta_dot",
-    "Phi",
-    "Phi_dot",
-    "delta_e",
-    "delta_c",
-)
+ALL_MEASUREMENTS = STATE_FIELDS
 
 
 class Controller(eqx.Module):

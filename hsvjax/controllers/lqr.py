@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import Inputs, State
+from .._dynamics import STATE_FIELDS, Inputs, State
 from .._linearize import Linearization, linearize
 from .._riccati import lqr
 from .base import Controller
@@ -77,19 +77,7 @@ BRYSON_INTEGRAL = dict(V=20.0, gamma=1.0 * _DEG, h=2000.0)
 BRYSON_INPUT = dict(Phi=0.2, delta_e=5.0 * _DEG, delta_c=5.0 * _DEG)
 
 TRACKABLE = ("V", "gamma", "h")
-_FIELD_ORDER = (
-    "h",
-    "V",
-    "alpha",
-    "theta",
-    "Q",
-    "eta",
-    "eta_dot",
-    "Phi",
-    "Phi_dot",
-    "delta_e",
-    "delta_c",
-)
+_FIELD_ORDER = STATE_FIELDS
 
 
 def _field_of(name: str) -> str:

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import atmosphere
-from .._dynamics import Inputs, State
+from .._dynamics import STATE_FIELDS, Inputs, State
 from .._trim import FlightCondition, trim
 from .base import Controller
 from .hierarchical import Hierarchical, HierarchicalGains
@@ -293,23 +293,7 @@ class ScheduledLQI(Controller):
     @property
     def measures(self):
         names = set(self.base.measures) | {"h", "V"}
-        return tuple(
-            f
-            for f in (
-                "h",
-                "V",
-                "alpha",
-                "theta",
-                "Q",
-                "eta",
-                "eta_dot",
-                "Phi",
-                "Phi_dot",
-                "delta_e",
-                "delta_c",
-            )
-            if f in names
-        )
+        return tuple(f for f in STATE_FIELDS if f in names)
 
     def init(self, tp, ref0):
         x0 = tp.state(phi_actuator=True, surface_actuators=True)

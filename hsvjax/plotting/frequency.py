@@ -49,6 +49,14 @@ def _style(n, alpha):
     return (0.25 if n > 1 else 1.0) if alpha is None else alpha
 
 
+def _phase_deg(h):
+    """Unwrapped phase in degrees, shifted by a multiple of 360 so that it starts in (-270, 90]
+    (a loop that starts on the negative real axis starts at -180, next to the -180 line the
+    margins are read from)."""
+    ph = np.degrees(np.unwrap(np.angle(h)))
+    return ph - 360.0 * np.ceil((ph[0] - 90.0) / 360.0)
+
+
 def bode_plot(
     sys,
     omega,
@@ -83,7 +91,7 @@ def bode_plot(
             w, 20 * np.log10(np.abs(hk)), color=color, alpha=a, label=label if k == 0 else None
         )
         color = ln.get_color()
-        ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(hk))), color=color, alpha=a)
+        ax_p.semilogx(w, _phase_deg(hk), color=color, alpha=a)
     ax_m.axhline(0.0, color="0.6", linewidth=0.7)
     ax_m.set_ylabel("magnitude (dB)")
     ax_p.set_ylabel("phase (deg)")
@@ -130,7 +138,7 @@ def annotate_margins(axes, sys, omega, *, io=(0, 0), color="C3"):
         ax_p.axvline(w, color=color, linestyle=":", linewidth=0.8)
     if np.isfinite(float(m.w_gc)):
         w = float(m.w_gc)
-        ph = np.degrees(np.unwrap(np.angle(_channel(siso, np.asarray(omega), (0, 0))[0])))
+        ph = _phase_deg(_channel(siso, np.asarray(omega), (0, 0))[0])
         ref = -180.0 + 360.0 * np.round((np.interp(w, np.asarray(omega), ph) - pm + 180.0) / 360.0)
         ax_p.vlines(w, ref, ref + pm, color=color, linewidth=1.5)
         ax_p.axhline(ref, color="0.6", linewidth=0.7)
@@ -203,7 +211,7 @@ def nichols_plot(sys, omega, *, ax=None, io=(0, 0), label=None, color=None, alph
         ax = _new_axes(1)[0]
     a = _style(h.shape[0], alpha)
     for k, hk in enumerate(h):
-        ph = np.degrees(np.unwrap(np.angle(hk)))
+        ph = _phase_deg(hk)
         (ln,) = ax.plot(
             ph, 20 * np.log10(np.abs(hk)), color=color, alpha=a, label=label if k == 0 else None
         )
