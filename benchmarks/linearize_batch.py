@@ -83,6 +83,45 @@ def analyse_one(veh: hj.Vehicle):
     return tp.converged, lin, pz
 
 
+def _stage_trim(veh):
+    return hj.trim(veh, COND, throw=False)
+
+
+def _stage_linearize(veh):
+    return hj.linearize(veh, _stage_trim(veh), inputs=INPUTS, outputs=OUTPUTS)
+
+
+def _stage_poles(veh):
+    from hsvjax import _linalg  # the eigenvalue routine poles_zeros uses for the poles
+
+    lin = _stage_linearize(veh)
+    return lin, _linalg.eigvals(lin.A)
+
+
+# Growing prefixes of analyse_one, for --stages.
+STAGES = (
+    ("trim", _stage_trim),
+    ("+ linearize", _stage_linearize),
+    ("+ poles", _stage_poles),
+    ("+ zeros (all)", analyse_one),
+)
+
+
+def time_stages(batch, repeat: int):
+    """Best-of-``repeat`` wall / CPU time of ``jit(vmap(prefix))`` for growing prefixes."""
+    rows = []
+    for name, f in STAGES:
+        compiled = jax.jit(jax.vmap(f)).lower(batch).compile()
+        jax.block_until_ready(compiled(batch))
+        runs = []
+        for _ in range(repeat):
+            with Timer() as t:
+                jax.block_until_ready(compiled(batch))
+            runs.append(t)
+        rows.append((name, min(runs, key=lambda r: r.wall)))
+    return rows
+
+
 def control_one(nv: NumpyVehicle, control, fd_eps: float):
     """The same work with python-control on the numpy model: returns (x_eq, u_eq, poles, zeros)."""
     n = nv.n_airframe
@@ -168,6 +207,11 @@ def main(argv=None):
         default=1e-6,
         help="step of control.linearize's forward differences (its default 1e-6)",
     )
+    parser.add_argument(
+        "--stages",
+        action="store_true",
+        help="also time growing prefixes of the JAX pipeline (trim; + linearize; + poles; all)",
+    )
     args = parser.parse_args(argv)
     if not 0 < args.n_loop <= args.n:
         parser.error("--n-loop must be between 1 and --n")
@@ -224,6 +268,14 @@ def main(argv=None):
         f"  run (compiled, best of {args.repeat}) {t_run} = {1e3 * per_jax:.4f} ms per vehicle "
         f"(median {np.median([r.wall for r in runs]):.4f} s wall); converged {conv.sum()} of {args.n}"
     )
+
+    if args.stages:
+        print(
+            f"  stages (growing prefixes, each its own jit(vmap) call, best of {args.repeat}; "
+            "wall / CPU s per call, CPU us per vehicle):"
+        )
+        for name, t in time_stages(batch, args.repeat):
+            print(f"    {name:14s} {t} = {1e6 * t.cpu / args.n:.2f} us CPU per vehicle")
 
     # ---- python-control loop on a subset ------------------------------------------------------
     members = [

@@ -32,6 +32,19 @@ _svdvals_raw = _per_member(lambda a: jnp.linalg.svd(a, compute_uv=False))
 
 
 @jax.custom_jvp
+def inv(a):
+    """``jnp.linalg.inv(a)``, one LAPACK call per member."""
+    return _inv_raw(a)
+
+
+@inv.defjvp
+def _inv_jvp(primals, tangents):
+    (a,), (da,) = primals, tangents
+    ai = inv(a)
+    return ai, -ai @ da @ ai
+
+
+@jax.custom_jvp
 def solve(a, b):
     """``jnp.linalg.solve(a, b)`` for a square ``a`` and a 2-D ``b``, one LAPACK call per member."""
     return _solve_raw(a, b)
@@ -41,8 +54,11 @@ def solve(a, b):
 def _solve_jvp(primals, tangents):
     a, b = primals
     da, db = tangents
-    x = _solve_raw(a, b)
-    return x, _inv_raw(a) @ (db - da @ x)
+    # the rule calls the wrapped functions, not the raw per-member calls: a derivative of this
+    # rule (second order, e.g. a margin's crossover found by implicit differentiation, then
+    # differentiated in the gains) again meets only these rules and matrix products
+    x = solve(a, b)
+    return x, inv(a) @ (db - da @ x)
 
 
 @jax.custom_jvp

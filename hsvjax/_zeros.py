@@ -18,6 +18,15 @@ which a rank test on the original pencil removes (smallest singular value of the
 relative to the largest below ``rank_tol``). The model is balanced by the typical
 magnitudes of its states, inputs and outputs first (zeros are invariant under that scaling).
 
+**Fast path.** A square system with ``D = 0`` whose ``C B`` is well conditioned (every channel
+of relative degree one, as (Phi, delta_e) -> (V, gamma)) has exactly ``n - m`` finite zeros, and no
+shifts or checks are needed: they are the eigenvalues of the zero dynamics, the restriction of
+``(I - B (C B)^-1 C) A`` to ``ker C`` (an ``(n - m) x (n - m)`` eigenproblem in an orthonormal basis
+of ``ker C``; ``C B`` is inverted and the basis built from Householder reflections in plain jnp,
+without LAPACK). Each model takes that path when its own ``C B`` passes the test (1-norm
+reciprocal condition above ``FAST_RCOND``), else the general shift-and-invert one; under ``vmap``
+the general path is skipped altogether when no member of the batch needs it.
+
 Returned zeros are differentiable (through ``jnp.linalg.eig``) for square systems; the validity
 mask is not (it is a decision). Under ``vmap`` every LAPACK call runs one model at a time
 (``hsvjax._linalg``): a batched call can deadlock jaxlib 0.10's CPU thread pool.
@@ -145,12 +154,124 @@ def _zeros_one(A, B, C, D, tol, rank_tol):
     return zeros[order], valid[order]
 
 
+# Smallest 1-norm reciprocal condition number of the (balanced) C B for the fast path; below it a
+# model goes through the general shift-and-invert algorithm.
+FAST_RCOND = 1e-6
+
+
+@jax.custom_batching.custom_vmap
+def _any_member(flag):
+    """``flag`` itself; under ``vmap``: whether it holds for any member, as one unbatched value (so
+    a ``lax.cond`` on it really branches, once for the whole batch, instead of computing both
+    branches and selecting)."""
+    return flag
+
+
+@_any_member.def_vmap
+def _any_member_rule(axis_size, in_batched, flag):
+    del axis_size
+    # Through _any_member again, so that an enclosing vmap reduces over its axis too.
+    return _any_member(jnp.any(flag, axis=0) if in_batched[0] else flag), False
+
+
+def _small_inv(G):
+    """Inverse of a small square matrix by Gauss-Jordan elimination with partial pivoting, in
+    plain jnp (unrolled; no LAPACK call). Non-finite for a singular ``G``."""
+    m = G.shape[0]
+    M = jnp.concatenate([G, jnp.eye(m, dtype=G.dtype)], axis=1)
+    rows = jnp.arange(m)
+    for k in range(m):
+        piv = k + jnp.argmax(jnp.abs(jax.lax.stop_gradient(M[k:, k])))
+        perm = jnp.where(rows == k, piv, jnp.where(rows == piv, k, rows))
+        M = M[perm]
+        M = M.at[k].set(M[k] / M[k, k])
+        f = jnp.where(rows == k, 0.0, M[:, k])
+        M = M - f[:, None] * M[k][None, :]
+    return M[:, m:]
+
+
+def _kernel_basis(C):
+    """Orthonormal basis (n x (n - p)) of ``ker C`` for a full-row-rank ``C`` (p x n): the
+    trailing columns of Q in ``C^T = Q R``, from p Householder reflections in plain jnp."""
+    p, n = C.shape
+    X = C.T
+    Q = jnp.eye(n, dtype=C.dtype)
+    for k in range(p):
+        x = X[k:, k]
+        nx = jnp.sqrt(jnp.sum(x * x))
+        alpha = jnp.where(x[0] >= 0.0, -nx, nx)
+        v = jnp.zeros(n, dtype=C.dtype).at[k:].set(x.at[0].add(-alpha))
+        v = v / jnp.sqrt(jnp.sum(v * v))
+        X = X - 2.0 * v[:, None] * (v @ X)[None, :]
+        Q = Q - 2.0 * (Q @ v)[:, None] * v[None, :]
+    return Q[:, p:]
+
+
+def _fast_ok(A, B, C, D):
+    """Whether a square model can take the fast path: finite, ``D = 0`` and a well-conditioned
+    ``C B``."""
+    G = jax.lax.stop_gradient(C @ B)
+    Ginv = _small_inv(G)
+    norm1 = lambda M: jnp.max(jnp.sum(jnp.abs(M), axis=0))
+    rcond = 1.0 / (norm1(G) * norm1(Ginv))
+    finite = jnp.all(jnp.isfinite(Ginv)) & jnp.isfinite(rcond)
+    finite = finite & jnp.all(jnp.isfinite(jax.lax.stop_gradient(A)))
+    return jnp.all(jax.lax.stop_gradient(D) == 0.0) & finite & (rcond > FAST_RCOND)
+
+
+def _zeros_fast(A, B, C, ok):
+    """The ``n - m`` zeros of a square model with ``D = 0`` and invertible ``C B``: eigenvalues of
+    the zero dynamics ``N^T (A - B (C B)^-1 C A) N`` (``N``: orthonormal basis of ``ker C``). Where
+    ``ok`` is False the inputs are replaced by harmless ones (finite results, finite gradients;
+    the caller discards them)."""
+    n, m = B.shape
+    if n == m:
+        return jnp.full(n, jnp.inf + 0j), jnp.zeros(n, dtype=bool)
+    A = jnp.where(ok, A, jnp.zeros_like(A))
+    C = jnp.where(ok, C, jnp.eye(m, n, dtype=C.dtype))
+    B = jnp.where(ok, B, jnp.eye(n, m, dtype=B.dtype))
+    Ginv = _small_inv(C @ B)
+    N = _kernel_basis(C)
+    AN = A @ N
+    Z = N.T @ (AN - B @ (Ginv @ (C @ AN)))
+    z = _linalg.eigvals(Z)
+    zeros = jnp.concatenate([z, jnp.full(m, jnp.inf + 0j)])
+    valid = jnp.arange(n) < n - m
+    return zeros, valid
+
+
+def _sorted(zeros, valid):
+    """Finite zeros first, by real part (a fixed-shape, vmappable layout)."""
+    z0 = jnp.where(valid, zeros, 0.0)
+    key = jnp.where(valid, jnp.real(z0), jnp.inf)
+    order = jnp.argsort(jax.lax.stop_gradient(key), stable=True)
+    return jnp.where(valid, z0, jnp.inf + 0j)[order], valid[order]
+
+
+def _zeros_member(A, B, C, D, tol, rank_tol):
+    """Zeros of one (balanced) model: the fast path where it applies, else :func:`_zeros_one`."""
+    if B.shape[1] != C.shape[0]:
+        return _zeros_one(A, B, C, D, tol, rank_tol)
+    ok = _fast_ok(A, B, C, D)
+    z_fast, v_fast = _sorted(*_zeros_fast(A, B, C, ok))
+
+    def with_general(operands):
+        A, B, C, D, z_fast, v_fast = operands
+        z_gen, v_gen = _zeros_one(A, B, C, D, tol, rank_tol)
+        return jnp.where(ok, z_fast, z_gen), jnp.where(ok, v_fast, v_gen)
+
+    return jax.lax.cond(
+        _any_member(~ok), with_general, lambda ops: (ops[4], ops[5]), (A, B, C, D, z_fast, v_fast)
+    )
+
+
 def transmission_zeros(lin: Linearization, *, tol: float = 1e-6, rank_tol: float = 1e-7):
     """Finite transmission zeros of ``lin``: ``(zeros, is_zero)`` arrays of length n (see
     :class:`PoleZero`). ``tol`` is the relative agreement required between the two shifts and
-    ``rank_tol`` the relative smallest singular value of the Rosenbrock matrix at a zero."""
+    ``rank_tol`` the relative smallest singular value of the Rosenbrock matrix at a zero (both for
+    the general path; the fast path of the module notes needs neither)."""
     A, B, C, D = _balanced(lin)
-    f = lambda A, B, C, D: _zeros_one(A, B, C, D, tol, rank_tol)
+    f = lambda A, B, C, D: _zeros_member(A, B, C, D, tol, rank_tol)
     for _ in range(A.ndim - 2):
         f = jax.vmap(f)
     return f(A, B, C, D)

@@ -129,14 +129,16 @@ def unflat(x, template, names):
     return out
 
 
-def cma_es(prob, budget, seed, loss):
+def cma_es(prob, budget, seed, loss, sigma0=1.0):
     """CMA-ES on the unconstrained parameters; returns (history costs, best-so-far, gains list, wall)."""
     import cma
 
     p0 = prob.space.params()
     names = prob.space.free
     x0 = flat(p0, names)
-    es = cma.CMAEvolutionStrategy(x0, 1.0, {"seed": seed + 1, "verbose": -9, "maxfevals": budget})
+    es = cma.CMAEvolutionStrategy(
+        x0, sigma0, {"seed": seed + 1, "verbose": -9, "maxfevals": budget}
+    )
     costs, best, gains = [], [], []
     b = np.inf
     t0 = time.perf_counter()
@@ -209,7 +211,7 @@ def run_size(setup, size, args):
         flush=True,
     )
     runs = []
-    for seed in range(args.seeds):
+    for seed in range(args.seed_offset, args.seed_offset + args.seeds):
         prob, val = setup.problems(size, seed)
         arrays = eqx.partition(prob, eqx.is_array)[0]
         loss = lambda p: loss_j(p, arrays)
@@ -228,7 +230,7 @@ def run_size(setup, size, args):
         u_gd = ratio * np.arange(1, len(gd.history.cost) + 1, dtype=float)
         # CMA-ES
         if not args.no_cma:
-            c_costs, c_best, c_x, t_cm = cma_es(prob, budget, seed, loss)
+            c_costs, c_best, c_x, t_cm = cma_es(prob, budget, seed, loss, args.sigma0)
         for name in ("random", "gradient", "cma-es"):
             if name == "random":
                 u, costs, b, wall = (
@@ -296,12 +298,19 @@ def run_size(setup, size, args):
     )
 
 
+def budget_to_reach(run, target, budget):
+    """The fraction of the budget a run used before its best cost reached ``target`` (inf: never)."""
+    u, b = np.asarray(run["units"]), np.asarray(run["best"])
+    hit = np.nonzero((b <= target) & (u <= budget + 1e-9))[0]
+    return float(u[hit[0]] / budget) if hit.size else float("inf")
+
+
 def table(results):
     methods = ("gradient", "random", "cma-es")
     lines = [
         "| parameters | method | best @10 % | best @50 % | best @100 % | validated (held-out) | wall (s) | "
-        "gradient @10 % ≤ best other @100 %? |",
-        "|---|---|---|---|---|---|---|---|",
+        "gradient @10 % ≤ best other @100 %? | budget the gradient needs to match it |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         med = lambda m, k: statistics.median(run[m][k] for run in r["runs"])
@@ -316,14 +325,18 @@ def table(results):
                     f"{'yes' if med('gradient', 'best_10') <= ref else 'no'} (training); "
                     f"{'yes' if med('gradient', 'validated') <= ref_v else 'no'} (validated @100 %)"
                 )
+                need = statistics.median(
+                    budget_to_reach(run["gradient"], ref, r["budget"]) for run in r["runs"]
+                )
+                check += f" | {'never' if not np.isfinite(need) else f'{100 * need:.0f} %'}"
             vals = [run[m]["validated"] for run in r["runs"]]
             lines.append(
                 f"| {r['n_params']} | {m} | {med(m, 'best_10'):.4g} | {med(m, 'best_50'):.4g} | "
                 f"{med(m, 'best_100'):.4g} | {med(m, 'validated'):.4g} ({min(vals):.4g}–{max(vals):.4g}) | "
-                f"{med(m, 'wall'):.0f} | {check} |"
+                f"{med(m, 'wall'):.0f} | {check or ' |'} |"
             )
         lines.append(
-            f"| {r['n_params']} | untuned (Bryson) | {r['initial']:.4g} | | | {r['initial_validated']:.4g} | | |"
+            f"| {r['n_params']} | untuned (Bryson) | {r['initial']:.4g} | | | {r['initial_validated']:.4g} | | | |"
         )
     return "\n".join(lines)
 
@@ -370,6 +383,12 @@ def main(argv=None):
     p.add_argument("--held-out", type=int, default=6, help="held-out validation vehicles")
     p.add_argument(
         "--lr", type=float, default=0.1, help="Adam learning rate (unconstrained parameters)"
+    )
+    p.add_argument(
+        "--sigma0", type=float, default=1.0, help="CMA-ES initial step (unconstrained parameters)"
+    )
+    p.add_argument(
+        "--seed-offset", type=int, default=0, help="first seed (training ensembles, keys)"
     )
     p.add_argument("--small", action="store_true", help="budgets x0.3, 2 seeds (a quick look)")
     p.add_argument(
