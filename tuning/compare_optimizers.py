@@ -32,6 +32,7 @@ import os
 import statistics
 import sys
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -44,6 +45,9 @@ from hsvjax import tuning as tu
 from hsvjax.controllers import MachQbar, NormalizedRBF, ScheduledLQI
 
 SIZES = (4, 30, 100)
+METHODS = ("gradient", "l-bfgs", "random", "cma-es")
+GRADIENT_METHODS = ("gradient", "l-bfgs")
+LABELS = {"gradient": "Adam", "l-bfgs": "L-BFGS", "random": "random search", "cma-es": "CMA-ES"}
 BUDGET = {4: 150, 30: 300, 100: 400}
 #: reverse mode at every size: on this objective a forward-mode gradient of even 4 parameters
 #: costs about 17 evaluations (the Riccati polish is differentiated per direction), reverse about 2.
@@ -228,10 +232,25 @@ def run_size(setup, size, args):
         )
         t_gd = time.perf_counter() - t
         u_gd = ratio * np.arange(1, len(gd.history.cost) + 1, dtype=float)
+        # L-BFGS (optax's, zoom line search): charged `ratio` per value-and-gradient evaluation
+        # its line search makes
+        if args.lbfgs:
+            t = time.perf_counter()
+            lb = tu.optimize(
+                prob,
+                optax.lbfgs(),
+                steps=steps,
+                key=key,
+                progress=False,
+                patience=10**6,
+                gradient=GRADIENT,
+            )
+            t_lb = time.perf_counter() - t
+            u_lb = ratio * np.cumsum(np.asarray(lb.history.evals, dtype=float))
         # CMA-ES
         if not args.no_cma:
             c_costs, c_best, c_x, t_cm = cma_es(prob, budget, seed, loss, args.sigma0)
-        for name in ("random", "gradient", "cma-es"):
+        for name in METHODS:
             if name == "random":
                 u, costs, b, wall = (
                     np.arange(1, budget + 1, dtype=float),
@@ -248,6 +267,16 @@ def run_size(setup, size, args):
                     t_gd,
                 )
                 gl = gd.history.gains
+            elif name == "l-bfgs":
+                if not args.lbfgs:
+                    continue
+                u, costs, b, wall = (
+                    u_lb,
+                    np.asarray(lb.history.cost),
+                    np.asarray(lb.history.best_cost),
+                    t_lb,
+                )
+                gl = lb.history.gains
             else:
                 if args.no_cma:
                     continue
@@ -278,7 +307,7 @@ def run_size(setup, size, args):
         msg = " | ".join(
             f"{m} {row[m]['best_10']:.4g}/{row[m]['best_50']:.4g}/{row[m]['best_100']:.4g} "
             f"(val {row[m]['validated']:.4g}, {row[m]['wall']:.0f} s)"
-            for m in ("gradient", "random", "cma-es")
+            for m in METHODS
             if m in row
         )
         print(f"  seed {seed}: best @10/50/100 %: {msg}", flush=True)
@@ -306,34 +335,33 @@ def budget_to_reach(run, target, budget):
 
 
 def table(results):
-    methods = ("gradient", "random", "cma-es")
     lines = [
         "| parameters | method | best @10 % | best @50 % | best @100 % | validated (held-out) | wall (s) | "
-        "gradient @10 % ≤ best other @100 %? | budget the gradient needs to match it |",
+        "@10 % ≤ best black-box @100 %? | budget needed to match it |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         med = lambda m, k: statistics.median(run[m][k] for run in r["runs"])
-        present = [m for m in methods if m in r["runs"][0]]
-        others = [m for m in present if m != "gradient"]
+        present = [m for m in METHODS if m in r["runs"][0]]
+        others = [m for m in present if m not in GRADIENT_METHODS]
         for m in present:
-            check = ""
-            if m == "gradient" and others:
+            check = " |"
+            if m in GRADIENT_METHODS and others:
                 ref = min(med(o, "best_100") for o in others)
                 ref_v = min(med(o, "validated") for o in others)
                 check = (
-                    f"{'yes' if med('gradient', 'best_10') <= ref else 'no'} (training); "
-                    f"{'yes' if med('gradient', 'validated') <= ref_v else 'no'} (validated @100 %)"
+                    f"{'yes' if med(m, 'best_10') <= ref else 'no'} (training); "
+                    f"{'yes' if med(m, 'validated') <= ref_v else 'no'} (validated @100 %)"
                 )
                 need = statistics.median(
-                    budget_to_reach(run["gradient"], ref, r["budget"]) for run in r["runs"]
+                    budget_to_reach(run[m], ref, r["budget"]) for run in r["runs"]
                 )
                 check += f" | {'never' if not np.isfinite(need) else f'{100 * need:.0f} %'}"
             vals = [run[m]["validated"] for run in r["runs"]]
             lines.append(
-                f"| {r['n_params']} | {m} | {med(m, 'best_10'):.4g} | {med(m, 'best_50'):.4g} | "
+                f"| {r['n_params']} | {LABELS[m]} | {med(m, 'best_10'):.4g} | {med(m, 'best_50'):.4g} | "
                 f"{med(m, 'best_100'):.4g} | {med(m, 'validated'):.4g} ({min(vals):.4g}–{max(vals):.4g}) | "
-                f"{med(m, 'wall'):.0f} | {check or ' |'} |"
+                f"{med(m, 'wall'):.0f} | {check} |"
             )
         lines.append(
             f"| {r['n_params']} | untuned (Bryson) | {r['initial']:.4g} | | | {r['initial_validated']:.4g} | | | |"
@@ -350,7 +378,7 @@ def plot(results, path):
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
     for ax, r in zip(axes[0], results):
         grid = np.linspace(1, r["budget"], 200)
-        for m, c in (("random", "C3"), ("gradient", "C0"), ("cma-es", "C2")):
+        for m, c in (("random", "C3"), ("gradient", "C0"), ("l-bfgs", "C1"), ("cma-es", "C2")):
             if m not in r["runs"][0]:
                 continue
             curves = []
@@ -359,8 +387,11 @@ def plot(results, path):
                 idx = np.searchsorted(u, grid, side="right") - 1
                 curves.append(np.where(idx >= 0, b[np.clip(idx, 0, None)], np.nan))
             curves = np.asarray(curves)
-            ax.plot(grid, np.nanmedian(curves, 0), color=c, label=f"{m} (median of {len(curves)})")
-            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=c, alpha=0.2)
+            with warnings.catch_warnings():  # before a method's first charged step: all NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                lo, mid, hi = (f(curves, 0) for f in (np.nanmin, np.nanmedian, np.nanmax))
+            ax.plot(grid, mid, color=c, label=f"{LABELS[m]} (median of {len(curves)})")
+            ax.fill_between(grid, lo, hi, color=c, alpha=0.2)
         ax.axhline(r["initial"], color="0.4", ls=":", label="Bryson weights")
         ax.axvline(0.1 * r["budget"], color="0.7", lw=0.8)
         ax.set_title(f"{r['n_params']} parameters ({r['n_points']} design points)")
@@ -390,6 +421,7 @@ def main(argv=None):
     p.add_argument(
         "--seed-offset", type=int, default=0, help="first seed (training ensembles, keys)"
     )
+    p.add_argument("--no-lbfgs", dest="lbfgs", action="store_false", help="skip the L-BFGS runs")
     p.add_argument("--small", action="store_true", help="budgets x0.3, 2 seeds (a quick look)")
     p.add_argument(
         "--no-cma", action="store_true", help="skip CMA-ES (when the cma package is missing)"

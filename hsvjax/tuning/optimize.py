@@ -46,6 +46,9 @@ class History:
     gains: list = field(default_factory=list)
     wall: list = field(default_factory=list)
     best_cost: list = field(default_factory=list)
+    #: value-and-gradient evaluations each step made: 1 for a first-order optimiser; the line
+    #: search's trials for ``optax.lbfgs`` (plus the starting point's on the first step)
+    evals: list = field(default_factory=list)
 
     def save_csv(self, path):
         names = sorted(self.gains[0]) if self.gains else []
@@ -229,7 +232,7 @@ def optimize(
             )
         else:
             out = _step(params, state, k, arrays, static, opt, mode)
-        new_params, state, value, gnorm, bad = out
+        new_params, state, value, gnorm, bad, evals = out
         value = float(value)
         n_bad += int(bad)
         dt = time.perf_counter() - t0
@@ -245,6 +248,7 @@ def optimize(
         hist.grad_norm.append(float(gnorm))
         hist.gains.append(_numpy_gains(problem.space.gains(params)))
         hist.wall.append(dt)
+        hist.evals.append(int(evals) + int(line_search and i == 0))
         finite = math.isfinite(value)
         significant = finite and (
             not math.isfinite(best[0]) or value < best[0] - rel_tol * abs(best[0])
@@ -287,7 +291,7 @@ def _step_first_order(params, state, k, arrays, static, opt, mode):
     value, grad = mode.value_and_grad(lambda p: prob.loss(p, k), params)
     grad, bad = _sanitize(grad)
     updates, state = opt.update(grad, state, params)
-    return optax.apply_updates(params, updates), state, value, optax.tree.norm(grad), bad
+    return optax.apply_updates(params, updates), state, value, optax.tree.norm(grad), bad, 1
 
 
 @eqx.filter_jit
@@ -297,7 +301,8 @@ def _step_line_search(params, state, k, arrays, static, opt, mode):
     value, grad = optax.value_and_grad_from_state(fn)(params, state=state)
     grad, bad = _sanitize(grad)
     updates, state = opt.update(grad, state, params, value=value, grad=grad, value_fn=fn)
-    return optax.apply_updates(params, updates), state, value, optax.tree.norm(grad), bad
+    trials = optax.tree_utils.tree_get(state, "num_linesearch_steps", 1)
+    return optax.apply_updates(params, updates), state, value, optax.tree.norm(grad), bad, trials
 
 
 @eqx.filter_jit
