@@ -169,6 +169,14 @@ def test_optimizers_reach_the_scipy_optimum(veh3, name):
     np.testing.assert_allclose(res.cost, ref.fun, rtol=1e-6)
     np.testing.assert_allclose([res.gains["Kp"], res.gains["Kd"]], np.exp(ref.x), rtol=2e-3)
     assert res.cost < 0.9 * res.initial_cost  # it did move (the start is far from the optimum)
+    # evaluations per step: one value-and-gradient for Adam; the line search's trials (at least
+    # one, and the starting point on the first step) for L-BFGS
+    ev = np.asarray(res.history.evals)
+    assert len(ev) == len(res.history.cost)
+    if name == "adam":
+        assert np.all(ev == 1)
+    else:
+        assert ev[0] >= 2 and np.all(ev >= 1) and ev.sum() > len(ev)
 
 
 def test_cvar_tuning_lowers_the_heldout_tail(veh3):
