@@ -2,6 +2,9 @@
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
+
+import hsvjax as hj
 
 
 def perturbed(veh, key, n, rel=0.05):
@@ -17,3 +20,22 @@ def perturbed(veh, key, n, rel=0.05):
         )
         for i in range(n)
     ]
+
+
+def make_lin(A, B, C, D=None):
+    """A Linearization of a hand-made system (states x1.., inputs u1.., outputs y1..: unit
+    scales); traceable, so it works inside ``jax.grad`` and ``vmap``."""
+    A, B, C = (jnp.atleast_2d(jnp.asarray(a, dtype=float)) for a in (A, B, C))
+    n, m, p = A.shape[0], B.shape[1], C.shape[0]
+    D = jnp.zeros((p, m)) if D is None else jnp.atleast_2d(jnp.asarray(D, dtype=float))
+    return hj.Linearization(
+        A=A,
+        B=B,
+        C=C,
+        D=D,
+        state_names=tuple(f"x{i + 1}" for i in range(n)),
+        input_names=tuple(f"u{i + 1}" for i in range(m)),
+        output_names=tuple(f"y{i + 1}" for i in range(p)),
+        x0=jnp.zeros(n),
+        u0=jnp.zeros(m),
+    )

@@ -12,7 +12,7 @@ import pytest
 import reference_model as ref
 import scipy.linalg
 import scipy.optimize
-from helpers import perturbed
+from helpers import make_lin, perturbed
 
 import hsvjax as hj
 
@@ -88,25 +88,6 @@ def assert_same_set(actual, expected, rtol, atol=0.0):
     err = np.abs(got - np.asarray(expected, dtype=complex))
     bound = rtol * np.abs(expected) + atol
     assert np.all(err <= bound), (got, expected, err)
-
-
-def make_lin(A, B, C, D=None):
-    """A Linearization of a hand-made system (states x1.., inputs u1.., outputs y1..: unit
-    scales)."""
-    A, B, C = (jnp.asarray(np.atleast_2d(np.asarray(a, dtype=float))) for a in (A, B, C))
-    n, m, p = A.shape[0], B.shape[1], C.shape[0]
-    D = jnp.zeros((p, m)) if D is None else jnp.asarray(np.atleast_2d(np.asarray(D, dtype=float)))
-    return hj.Linearization(
-        A=A,
-        B=B,
-        C=C,
-        D=D,
-        state_names=tuple(f"x{i + 1}" for i in range(n)),
-        input_names=tuple(f"u{i + 1}" for i in range(m)),
-        output_names=tuple(f"y{i + 1}" for i in range(p)),
-        x0=jnp.zeros(n),
-        u0=jnp.zeros(m),
-    )
 
 
 def has_slycot():

@@ -9,29 +9,12 @@ import numpy as np
 import pytest
 import reference_model as ref
 import scipy.linalg
+from helpers import make_lin
 
 import hsvjax as hj
 import hsvjax._zeros as zm
 
-
-def _lin(A, B, C, D=None):
-    A, B, C = (jnp.asarray(a, dtype=float) for a in (A, B, C))
-    n, m, p = A.shape[0], B.shape[1], C.shape[0]
-    D = jnp.zeros((p, m)) if D is None else jnp.asarray(D, dtype=float)
-    return hj.Linearization(
-        A=A,
-        B=B,
-        C=C,
-        D=D,
-        state_names=tuple(f"x{i + 1}" for i in range(n)),
-        input_names=tuple(f"u{i + 1}" for i in range(m)),
-        output_names=tuple(f"y{i + 1}" for i in range(p)),
-        x0=jnp.zeros(n),
-        u0=jnp.zeros(m),
-        state_scales=jnp.ones(n),
-        input_scales=jnp.ones(m),
-        output_scales=jnp.ones(p),
-    )
+_lin = make_lin
 
 
 def _random_square(rng, n, m):

@@ -193,6 +193,12 @@ def calibrate(prob, loss_j, arrays, pairs: int = 15):
     return statistics.median(t_e), statistics.median(r)
 
 
+def _trace(units, result, wall):
+    """(units, costs, best-so-far, wall, gains list) of a tuning or random-search run."""
+    h = result.history
+    return units, np.asarray(h.cost), np.asarray(h.best_cost), wall, h.gains
+
+
 def best_at(units, best, frac_budget):
     ok = units <= frac_budget + 1e-9
     return float(np.min(best[ok])) if np.any(ok) else float("nan")
@@ -252,31 +258,13 @@ def run_size(setup, size, args):
             c_costs, c_best, c_x, t_cm = cma_es(prob, budget, seed, loss, args.sigma0)
         for name in METHODS:
             if name == "random":
-                u, costs, b, wall = (
-                    np.arange(1, budget + 1, dtype=float),
-                    np.asarray(rs.history.cost),
-                    np.asarray(rs.history.best_cost),
-                    t_rs,
-                )
-                gl = rs.history.gains
+                u, costs, b, wall, gl = _trace(np.arange(1, budget + 1, dtype=float), rs, t_rs)
             elif name == "gradient":
-                u, costs, b, wall = (
-                    u_gd,
-                    np.asarray(gd.history.cost),
-                    np.asarray(gd.history.best_cost),
-                    t_gd,
-                )
-                gl = gd.history.gains
+                u, costs, b, wall, gl = _trace(u_gd, gd, t_gd)
             elif name == "l-bfgs":
                 if not args.lbfgs:
                     continue
-                u, costs, b, wall = (
-                    u_lb,
-                    np.asarray(lb.history.cost),
-                    np.asarray(lb.history.best_cost),
-                    t_lb,
-                )
-                gl = lb.history.gains
+                u, costs, b, wall, gl = _trace(u_lb, lb, t_lb)
             else:
                 if args.no_cma:
                     continue
