@@ -19,13 +19,14 @@ import time
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(__file__))
 import _common  # noqa: E402
 
 import hsvjax as hj  # noqa: E402
 from hsvjax import tuning as tu  # noqa: E402
-from hsvjax.controllers import Hierarchical  # noqa: E402
+from hsvjax.controllers import Hierarchical, ScheduledHierarchical  # noqa: E402
 
 
 def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
@@ -44,6 +45,22 @@ def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
             cost,
             model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(seed), 1), n_ensemble),
         )
+    return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
+
+
+def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: int = 0):
+    """The S2 problem with K1..K4 scheduled over (Mach, qbar) design points
+    (:class:`hsvjax.controllers.ScheduledHierarchical`, 4 parameters per point): the many-parameter
+    case of issue 12's targets (reverse mode ≤ 4x the evaluation for ≥ 30 parameters)."""
+    _, veh, scenario, base = s2_problem(1)
+    conds = [hj.FlightCondition(mach=m, qbar=q) for m in machs for q in qbars]
+    ctrl = ScheduledHierarchical.from_points(base, veh, conds)
+    space = tu.scheduled_hierarchical_space(ctrl)
+    cost = tu.SimulationCost(scenario)
+    model = hj.uncertainty.scale_model(rel=rel)
+    obj = tu.Ensemble(
+        cost, model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(seed), 1), n_ensemble)
+    )
     return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
 
 
@@ -74,13 +91,25 @@ def main(argv=None):
     p.add_argument(
         "--optimize-steps", type=int, default=8, help="also time tu.optimize's steps (0: skip)"
     )
+    p.add_argument(
+        "--scheduled",
+        action="store_true",
+        help="K1..K4 scheduled over 8 (Mach, qbar) points (32 parameters) instead of 4 gains",
+    )
     args = p.parse_args(argv)
     hj.enable_x64()
-    problem, veh, scenario, ctrl = s2_problem(args.ensemble)
+    if args.scheduled:
+        problem, veh, scenario, ctrl = scheduled_problem(
+            args.ensemble, (9.5, 10.0, 10.5, 11.0), (1200.0, 1800.0)
+        )
+    else:
+        problem, veh, scenario, ctrl = s2_problem(args.ensemble)
     params = problem.space.params()
+    n_par = sum(int(v.size) for v in params.values())
+    target = 4.0 if n_par >= 30 else 2.5
     print(
         f"S2 problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
-        f"{', '.join(problem.space.free)}; {_common.load()}",
+        f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}",
         flush=True,
     )
     steps = int(
@@ -108,8 +137,8 @@ def main(argv=None):
         print(
             f"{name:14s} value_and_grad: compile {c:.1f} s, run {t:.3f} s = {ratio:.2f}x forward "
             f"(CPU {cpu:.3f} s = {cpu / max(cpu_fwd, 1e-9):.2f}x) "
-            f"[≤ 2.5x: {_common.mark(ratio <= 2.5)}; compile ≤ 20 s: {_common.mark(c <= 20)}]  "
-            f"value {float(val):.6g}, grad {[round(float(v), 6) for v in g.values()]}",
+            f"[≤ {target:g}x: {_common.mark(ratio <= target)}; compile ≤ 20 s: {_common.mark(c <= 20)}]  "
+            f"value {float(val):.6g}, grad norm {float(jnp.sqrt(sum(jnp.sum(v**2) for v in g.values()))):.6g}",
             flush=True,
         )
     if args.optimize_steps:
