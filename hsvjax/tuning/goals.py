@@ -117,7 +117,16 @@ class _LoopGoal(Goal):
     """Common fields of the loop goals: ``scenario`` (plant set-up, trim), ``vehicles`` (one or
     a batch), ``omega`` (frequency grid, rad/s), ``at`` (``"input"``/``"output"``), ``loop``
     (optional ``loop(ctrl, veh) -> square loop``, replacing :func:`hsvjax.loop_transfer`),
-    ``channels`` (loop indices; default all, loop at a time, the worst counts)."""
+    ``channels`` (loop indices; default all, loop at a time, the worst counts). They are
+    keyword-only, after each goal's own bound."""
+
+    scenario: object = eqx.field(default=None, kw_only=True)
+    vehicles: object = eqx.field(default=None, kw_only=True)
+    omega: jax.Array = eqx.field(default=None, kw_only=True)
+    risk: AbstractRisk = eqx.field(default=Mean(), kw_only=True)
+    at: str = eqx.field(static=True, default="input", kw_only=True)
+    loop: Callable | None = eqx.field(static=True, default=None, kw_only=True)
+    channels: tuple | None = eqx.field(static=True, default=None, kw_only=True)
 
     def __check_init__(self):
         if self.loop is None and (self.scenario is None or self.vehicles is None):
@@ -148,16 +157,9 @@ class DiskMarginGoal(_LoopGoal):
     (``alpha = 0.6`` balanced: about 5.4 dB and 33 deg of simultaneous gain/phase variation.)"""
 
     min_margin: float
-    scenario: object = None
-    vehicles: object = None
-    omega: jax.Array = None
-    risk: AbstractRisk = Mean()
-    at: str = eqx.field(static=True, default="input")
-    loop: Callable | None = eqx.field(static=True, default=None)
-    channels: tuple | None = eqx.field(static=True, default=None)
-    skew: float = 0.0
-    scale: float = 0.1
-    temperature: float = 0.005
+    skew: float = eqx.field(default=0.0, kw_only=True)
+    scale: float = eqx.field(default=0.1, kw_only=True)
+    temperature: float = eqx.field(default=0.005, kw_only=True)
 
     @property
     def upper(self):
@@ -188,15 +190,8 @@ class PhaseMarginGoal(_LoopGoal):
     function at the crossover); the smooth version takes a soft minimum over the channels."""
 
     min_deg: float
-    scenario: object = None
-    vehicles: object = None
-    omega: jax.Array = None
-    risk: AbstractRisk = Mean()
-    at: str = eqx.field(static=True, default="input")
-    loop: Callable | None = eqx.field(static=True, default=None)
-    channels: tuple | None = eqx.field(static=True, default=None)
-    scale: float = 10.0
-    temperature: float = 1.0
+    scale: float = eqx.field(default=10.0, kw_only=True)
+    temperature: float = eqx.field(default=1.0, kw_only=True)
 
     @property
     def upper(self):
@@ -219,15 +214,8 @@ class FlexibleDampingGoal(_LoopGoal):
     smooth version takes a soft minimum over the modes."""
 
     min_zeta: float
-    scenario: object = None
-    vehicles: object = None
-    omega: jax.Array = None
-    risk: AbstractRisk = Mean()
-    at: str = eqx.field(static=True, default="input")
-    loop: Callable | None = eqx.field(static=True, default=None)
-    channels: tuple | None = eqx.field(static=True, default=None)
-    scale: float = 0.01
-    temperature: float = 0.0005
+    scale: float = eqx.field(default=0.01, kw_only=True)
+    temperature: float = eqx.field(default=0.0005, kw_only=True)
 
     @property
     def upper(self):
@@ -244,7 +232,15 @@ class FlexibleDampingGoal(_LoopGoal):
 
 class _SimGoal(Goal):
     """Common part of the simulation goals: ``scenario`` flown with ``saturation`` (default
-    "smooth") and the solver settings; ``output`` the signal."""
+    "smooth") and the solver settings, on ``vehicles`` aggregated by ``risk`` (keyword-only)."""
+
+    scenario: object = eqx.field(default=None, kw_only=True)
+    vehicles: object = eqx.field(default=None, kw_only=True)
+    risk: AbstractRisk = eqx.field(default=Mean(), kw_only=True)
+    saturation: str = eqx.field(static=True, default="smooth", kw_only=True)
+    rtol: float = eqx.field(default=1e-6, kw_only=True)
+    atol: float = eqx.field(default=1e-6, kw_only=True)
+    max_steps: int = eqx.field(static=True, default=20_000, kw_only=True)
 
     def _sim(self, ctrl, veh):
         return simulate(
@@ -256,6 +252,18 @@ class _SimGoal(Goal):
             atol=self.atol,
             max_steps=self.max_steps,
         )
+
+
+def _output(sim, name):
+    return step_output(sim, name, relative=False)
+
+
+class _StepGoal(_SimGoal):
+    """A simulation goal on a step response: ``output`` (default gamma) and the commanded change
+    ``yfinal`` (default the reference's last value minus the initial output), keyword-only."""
+
+    output: str = eqx.field(static=True, default="gamma", kw_only=True)
+    yfinal: float | None = eqx.field(default=None, kw_only=True)
 
     def _yfinal(self, sim):
         if self.yfinal is not None:
@@ -271,27 +279,14 @@ class _SimGoal(Goal):
         return r[-1] - y[0]
 
 
-def _output(sim, name):
-    return step_output(sim, name, relative=False)
-
-
-class OvershootGoal(_SimGoal):
+class OvershootGoal(_StepGoal):
     """Overshoot of ``output`` (default gamma) in ``scenario`` ``<= max_percent`` (%), relative
     to the commanded change (``yfinal``: default the reference's last value minus the initial
     output). Smooth version: :func:`hsvjax.smooth_step_info`."""
 
     max_percent: float
-    scenario: object = None
-    vehicles: object = None
-    risk: AbstractRisk = Mean()
-    output: str = eqx.field(static=True, default="gamma")
-    yfinal: float | None = None
-    saturation: str = eqx.field(static=True, default="smooth")
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = eqx.field(static=True, default=20_000)
-    scale: float = 5.0
-    width: float = 0.01
+    scale: float = eqx.field(default=5.0, kw_only=True)
+    width: float = eqx.field(default=0.01, kw_only=True)
 
     @property
     def upper(self):
@@ -309,23 +304,14 @@ class OvershootGoal(_SimGoal):
         return step_info(sim, output=self.output, yfinal=yf).Overshoot
 
 
-class SettlingTimeGoal(_SimGoal):
+class SettlingTimeGoal(_StepGoal):
     """Settling time of ``output`` into ``threshold`` (2 %) of the commanded change
     ``<= max_time`` (s). Smooth version: :func:`hsvjax.smooth_step_info`."""
 
     max_time: float
-    scenario: object = None
-    vehicles: object = None
-    risk: AbstractRisk = Mean()
-    output: str = eqx.field(static=True, default="gamma")
-    yfinal: float | None = None
-    threshold: float = 0.02
-    saturation: str = eqx.field(static=True, default="smooth")
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = eqx.field(static=True, default=20_000)
-    scale: float = 1.0
-    width: float = 0.01
+    threshold: float = eqx.field(default=0.02, kw_only=True)
+    scale: float = eqx.field(default=1.0, kw_only=True)
+    width: float = eqx.field(default=0.01, kw_only=True)
 
     @property
     def upper(self):
@@ -358,15 +344,8 @@ class ElevatorPeakGoal(_SimGoal):
     maximum with ``width`` (rad)."""
 
     limit: float
-    scenario: object = None
-    vehicles: object = None
-    risk: AbstractRisk = Mean()
-    saturation: str = eqx.field(static=True, default="smooth")
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = eqx.field(static=True, default=20_000)
-    scale: float = math.radians(1.0)
-    width: float = math.radians(0.05)
+    scale: float = eqx.field(default=math.radians(1.0), kw_only=True)
+    width: float = eqx.field(default=math.radians(0.05), kw_only=True)
 
     @property
     def upper(self):
@@ -392,17 +371,10 @@ class TrackingGoal(_SimGoal):
     :class:`hsvjax.tuning.SimulationCost` (default all: tracking, effort, saturation, flex,
     departure) for ``scenario`` with ``weights``."""
 
-    scenario: object = None
-    vehicles: object = None
-    risk: AbstractRisk = Mean()
-    weights: object = None
-    terms: tuple | None = eqx.field(static=True, default=None)
-    max_cost: float = 0.0
-    saturation: str = eqx.field(static=True, default="smooth")
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = eqx.field(static=True, default=20_000)
-    scale: float = 1.0
+    weights: object = eqx.field(default=None, kw_only=True)
+    terms: tuple | None = eqx.field(static=True, default=None, kw_only=True)
+    max_cost: float = eqx.field(default=0.0, kw_only=True)
+    scale: float = eqx.field(default=1.0, kw_only=True)
 
     @property
     def upper(self):
