@@ -258,3 +258,20 @@ def test_simulation_cost_gradient_matches_finite_differences(s2_short):
     terms = prob.objective.terms(prob.ctrl)
     assert set(terms) == {"tracking", "effort", "saturation", "flex", "departure"}
     np.testing.assert_allclose(sum(float(t) for t in terms.values()), float(v), rtol=1e-9)
+
+
+def test_budget_curve_is_the_median_best_so_far():
+    """hj.plotting.budget_curve: at each budget the median over runs of the last best cost reached
+    by then (NaN before a run's first iteration, left out of the median)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [([1.0, 3.0, 6.0], [5.0, 4.0, 1.0]), ([2.0, 4.0], [6.0, 2.0]), ([1.5, 5.0], [3.0, 3.0])]
+    fig, ax = plt.subplots()
+    grid, mid = hj.plotting.budget_curve(ax, runs, 6.0, n=6, label="x")
+    plt.close(fig)
+    np.testing.assert_allclose(grid, [1, 2, 3, 4, 5, 6])
+    # budget 1: only run 0 has started (5); 2: 5, 6, 3; 3: 4, 6, 3; 4: 4, 2, 3; 5: 4, 2, 3; 6: 1, 2, 3
+    np.testing.assert_allclose(mid, [5.0, 5.0, 4.0, 3.0, 3.0, 2.0])

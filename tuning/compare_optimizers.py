@@ -32,7 +32,6 @@ import os
 import statistics
 import sys
 import time
-import warnings
 
 import equinox as eqx
 import jax
@@ -365,21 +364,11 @@ def plot(results, path):
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
     for ax, r in zip(axes[0], results):
-        grid = np.linspace(1, r["budget"], 200)
         for m, c in (("random", "C3"), ("gradient", "C0"), ("l-bfgs", "C1"), ("cma-es", "C2")):
             if m not in r["runs"][0]:
                 continue
-            curves = []
-            for run in r["runs"]:
-                u, b = np.asarray(run[m]["units"]), np.asarray(run[m]["best"])
-                idx = np.searchsorted(u, grid, side="right") - 1
-                curves.append(np.where(idx >= 0, b[np.clip(idx, 0, None)], np.nan))
-            curves = np.asarray(curves)
-            with warnings.catch_warnings():  # before a method's first charged step: all NaN
-                warnings.simplefilter("ignore", RuntimeWarning)
-                lo, mid, hi = (f(curves, 0) for f in (np.nanmin, np.nanmedian, np.nanmax))
-            ax.plot(grid, mid, color=c, label=f"{LABELS[m]} (median of {len(curves)})")
-            ax.fill_between(grid, lo, hi, color=c, alpha=0.2)
+            runs = [(run[m]["units"], run[m]["best"]) for run in r["runs"]]
+            hj.plotting.budget_curve(ax, runs, r["budget"], color=c, label=LABELS[m])
         ax.axhline(r["initial"], color="0.4", ls=":", label="Bryson weights")
         ax.axvline(0.1 * r["budget"], color="0.7", lw=0.8)
         ax.set_title(f"{r['n_params']} parameters ({r['n_points']} design points)")

@@ -231,16 +231,9 @@ def plot(results, path):
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
     for ax, r in zip(axes[0], results):
-        grid = np.linspace(1, r["budget"], 200)
         for m, c in (("random", "C3"), ("gradient", "C0")):
-            curves = []
-            for run in r["runs"]:
-                u, b = np.asarray(run[m]["units"]), np.asarray(run[m]["best"])
-                idx = np.searchsorted(u, grid, side="right") - 1
-                curves.append(np.where(idx >= 0, b[np.clip(idx, 0, None)], np.nan))
-            curves = np.asarray(curves)
-            ax.plot(grid, np.nanmedian(curves, 0), color=c, label=f"{m} (median of {len(curves)})")
-            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=c, alpha=0.2)
+            runs = [(run[m]["units"], run[m]["best"]) for run in r["runs"]]
+            hj.plotting.budget_curve(ax, runs, r["budget"], color=c, label=m)
         ax.axhline(r["initial"], color="0.4", ls=":", label="seed's gains")
         ax.set_title(r["case"])
         ax.set_xlabel("budget used (objective-evaluation equivalents)")

@@ -6,7 +6,8 @@ backend or changes ``rcParams``.
 * time histories: :func:`plot_time_histories`, :func:`plot_tracking_errors`;
 * Monte Carlo sweeps: :func:`fan`, :func:`histogram`, :func:`sensitivity_bars`;
 * frequency domain: :func:`bode_plot`, :func:`nyquist_plot`, :func:`nichols_plot`,
-  :func:`sigma_plot`, :func:`annotate_margins`, :func:`root_locus`.
+  :func:`sigma_plot`, :func:`annotate_margins`, :func:`root_locus`;
+* tuning: :func:`budget_curve` (best cost so far against the budget, over seeds).
 """
 
 from .frequency import annotate_margins as annotate_margins
@@ -23,3 +24,4 @@ from .sweeps import histogram as histogram
 from .sweeps import sensitivity_bars as sensitivity_bars
 from .time_histories import plot_time_histories as plot_time_histories
 from .time_histories import plot_tracking_errors as plot_tracking_errors
+from .tuning import budget_curve as budget_curve

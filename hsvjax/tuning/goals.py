@@ -41,7 +41,6 @@ from .._margins import (
     smooth_min,
 )
 from .._modes import flexible_mode_damping
-from .._simulate import simulate
 from .._step_info import smooth_step_info, step_info, step_output
 from .objectives import SimulationCost
 from .risk import AbstractRisk, Mean
@@ -242,16 +241,19 @@ class _SimGoal(Goal):
     atol: float = eqx.field(default=1e-6, kw_only=True)
     max_steps: int = eqx.field(static=True, default=20_000, kw_only=True)
 
-    def _sim(self, ctrl, veh):
-        return simulate(
-            veh,
-            ctrl,
+    def _cost(self, weights=None) -> SimulationCost:
+        """The scenario and solver settings as a :class:`SimulationCost` (its run and terms)."""
+        return SimulationCost(
             self.scenario,
+            weights,
             saturation=self.saturation,
             rtol=self.rtol,
             atol=self.atol,
             max_steps=self.max_steps,
         )
+
+    def _sim(self, ctrl, veh):
+        return self._cost().simulate(ctrl, veh)
 
 
 def _output(sim, name):
@@ -385,15 +387,7 @@ class TrackingGoal(_SimGoal):
         return self.max_cost
 
     def measure(self, ctrl, veh, smooth):
-        cost = SimulationCost(
-            self.scenario,
-            self.weights,
-            saturation=self.saturation,
-            rtol=self.rtol,
-            atol=self.atol,
-            max_steps=self.max_steps,
-        )
-        t = cost.terms(ctrl, veh)
+        t = self._cost(self.weights).terms(ctrl, veh)
         keys = tuple(t) if self.terms is None else self.terms
         return sum(t[k] for k in keys)
 
