@@ -146,6 +146,12 @@ def _s3_base(veh):
     return presets.three_mode() if veh is None else veh
 
 
+def _scaled(base: Vehicle, factors) -> tuple:
+    """``(field, value)`` plant overrides for a scenario's ``limits``: each ``(field, scale)`` of
+    ``factors`` applied to ``base``'s value (the controller keeps the nominal design vehicle)."""
+    return tuple((f, float(getattr(base, f)) * float(k)) for f, k in factors)
+
+
 def altitude_profile(
     veh: Vehicle | None = None,
     *,
@@ -176,9 +182,7 @@ def altitude_profile(
         ("de_max", 0.2618),
     )
     if aero:
-        limits = limits + tuple(
-            (f, float(getattr(base, f)) * (1.0 + float(aero))) for f in AERO_FIELDS
-        )
+        limits = limits + _scaled(base, [(f, 1.0 + float(aero)) for f in AERO_FIELDS])
     ref = AltitudeProfile(h0=85_000.0, dh=5000.0, V0=7846.4, V_step=V_step, t_V_step=t_V_step)
     name = "altitude_profile" if not aero else f"altitude_profile_aero{round(100 * aero):d}"
     return Scenario(
@@ -257,7 +261,7 @@ def climb_output_feedback(
     ``hj.uncertainty.Model`` for Monte Carlo runs."""
     base = presets.three_mode() if veh is None else veh
     limits = (("de_min", rad(-20.0)), ("de_max", rad(20.0)), ("Phi_min", 0.05), ("Phi_max", 1.5))
-    limits = limits + tuple((f, float(getattr(base, f)) * float(k)) for f, k in factors)
+    limits = limits + _scaled(base, factors)
     ref = PrefilteredSteps(h0=85_000.0, V0=7702.0808)
     name = "climb_output_feedback_uncertain" if factors else "climb_output_feedback"
     return Scenario(
