@@ -47,6 +47,33 @@ class Linearization(eqx.Module):
     input_scales: jax.Array | None = None
     output_scales: jax.Array | None = None
 
+    @classmethod
+    def from_control(cls, sys, *, state_names=None) -> Linearization:
+        """A Linearization of a python-control system (``StateSpace``, or anything ``control.ss``
+        converts), with its state, input and output labels (``state_names`` to rename the states)
+        and a zero trim. The inverse of :meth:`to_control`."""
+        try:
+            import control
+        except ImportError as err:  # pragma: no cover - depends on the environment
+            raise ImportError("from_control() needs python-control: pip install control") from err
+        sys = control.ss(sys)
+        names = tuple(sys.state_labels) if state_names is None else tuple(state_names)
+        if len(names) != sys.nstates:
+            raise ValueError(
+                f"from_control: {len(names)} state names for a system of {sys.nstates} states."
+            )
+        return cls(
+            A=jnp.asarray(sys.A, dtype=float),
+            B=jnp.asarray(sys.B, dtype=float),
+            C=jnp.asarray(sys.C, dtype=float),
+            D=jnp.asarray(sys.D, dtype=float),
+            state_names=names,
+            input_names=tuple(sys.input_labels),
+            output_names=tuple(sys.output_labels),
+            x0=jnp.zeros(sys.nstates),
+            u0=jnp.zeros(sys.ninputs),
+        )
+
     def to_control(self):
         """A ``control.StateSpace`` with the same names (needs python-control)."""
         try:

@@ -10,19 +10,7 @@ import hsvjax as hj
 
 
 def _lin(sys, names=None):
-    n = sys.nstates
-    names = names or tuple(f"x{i}" for i in range(n))
-    return hj.Linearization(
-        A=jnp.asarray(sys.A),
-        B=jnp.asarray(sys.B),
-        C=jnp.asarray(sys.C),
-        D=jnp.asarray(sys.D),
-        state_names=tuple(names),
-        input_names=tuple(f"u{i}" for i in range(sys.ninputs)),
-        output_names=tuple(f"y{i}" for i in range(sys.noutputs)),
-        x0=jnp.zeros(n),
-        u0=jnp.zeros(sys.ninputs),
-    )
+    return hj.Linearization.from_control(sys, state_names=names)
 
 
 def flexible_plant(wf=2.0, zf=0.02):
@@ -175,3 +163,23 @@ def test_output_loop_names(c1_setup):
     )
     po = np.sort_complex(np.linalg.eigvals(np.asarray(hj.feedback(Lo).A)))
     np.testing.assert_allclose(np.sort(np.abs(pi)), np.sort(np.abs(po)), rtol=1e-6, atol=1e-9)
+
+
+def test_from_control_round_trip():
+    """Linearization.from_control keeps the matrices and the labels; to_control inverts it."""
+    sys = control.ss(
+        [[0.0, 1.0], [-2.0, -0.3]],
+        [[0.0], [1.0]],
+        [[1.0, 0.0]],
+        [[0.0]],
+        states=["q", "w"],
+        inputs=["f"],
+        outputs=["pos"],
+    )
+    lin = hj.Linearization.from_control(sys)
+    assert (lin.state_names, lin.input_names, lin.output_names) == (("q", "w"), ("f",), ("pos",))
+    back = lin.to_control()
+    for a, b in ((back.A, sys.A), (back.B, sys.B), (back.C, sys.C), (back.D, sys.D)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="state names"):
+        hj.Linearization.from_control(sys, state_names=("a",))

@@ -13,20 +13,7 @@ W = np.logspace(-2, 2, 3000)
 
 
 def _lin(sys, names=None):
-    sys = control.ss(sys)
-    n = sys.nstates
-    names = names or tuple(f"x{i}" for i in range(n))
-    return hj.Linearization(
-        A=jnp.asarray(sys.A),
-        B=jnp.asarray(sys.B),
-        C=jnp.asarray(sys.C),
-        D=jnp.asarray(sys.D),
-        state_names=tuple(names),
-        input_names=tuple(f"u{i}" for i in range(sys.ninputs)),
-        output_names=tuple(f"u{i}" for i in range(sys.noutputs)),
-        x0=jnp.zeros(n),
-        u0=jnp.zeros(sys.ninputs),
-    )
+    return hj.Linearization.from_control(sys, state_names=names)
 
 
 def flexible_loop(k=1.2, wf=2.0, zf=0.02, c=0.3):
