@@ -1,12 +1,12 @@
 """Cost of a gradient against the forward evaluation, for the tuning problems of ``tuning/optimize_gains.py``.
 
-    python benchmarks/gradient_cost.py                  # S2 default problem: new hierarchical law, γ step, 3 vehicles
+    python benchmarks/gradient_cost.py                  # default problem: new hierarchical law, γ step, 3 vehicles
     python benchmarks/gradient_cost.py --ensemble 1 --repeat 2
 
 For each gradient mode (:class:`hsvjax.tuning.Forward`, :class:`~hsvjax.tuning.Reverse` with
 diffrax's default checkpoints and with checkpoints sized to the step count) it prints the compile
 time (first call minus a warm call) and the warm time of ``value_and_grad`` as a ratio to the warm
-forward evaluation of the same objective, all in one process. Targets (issue 12): value_and_grad ≤
+forward evaluation of the same objective, all in one process. Targets: value_and_grad ≤
 2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s.
 """
 
@@ -49,9 +49,9 @@ def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
 
 
 def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: int = 0):
-    """The S2 problem with K1..K4 scheduled over (Mach, qbar) design points
+    """The same γ-step problem with K1..K4 scheduled over (Mach, qbar) design points
     (:class:`hsvjax.controllers.ScheduledHierarchical`, 4 parameters per point): the many-parameter
-    case of issue 12's targets (reverse mode ≤ 4x the evaluation for ≥ 30 parameters)."""
+    case (target: reverse mode ≤ 4x the evaluation for ≥ 30 parameters)."""
     _, veh, scenario, base = s2_problem(1)
     conds = [hj.FlightCondition(mach=m, qbar=q) for m in machs for q in qbars]
     ctrl = ScheduledHierarchical.from_points(base, veh, conds)
@@ -108,7 +108,7 @@ def main(argv=None):
     n_par = sum(int(v.size) for v in params.values())
     target = 4.0 if n_par >= 30 else 2.5
     print(
-        f"S2 problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
+        f"problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
         f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}",
         flush=True,
     )
