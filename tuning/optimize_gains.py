@@ -3,7 +3,7 @@ criterion), robustly over a Monte Carlo ensemble of perturbed vehicles.
 
     python3 tuning/optimize_gains.py                       # default: new hierarchical law on the γ step
     python3 tuning/optimize_gains.py --controller original --objective cvar --ensemble 8
-    python3 tuning/optimize_gains.py --controller c1 --scenario parker_climb --duration 100
+    python3 tuning/optimize_gains.py --controller feedback_linearization --scenario parker_climb --duration 100
     python3 tuning/optimize_gains.py --controller backstepping --duration 60 --objective nominal
     python3 tuning/optimize_gains.py --controller output_feedback --duration 30 --objective nominal
     python3 tuning/optimize_gains.py --controller original --objective lyapunov --steps 100 --starts 50
@@ -48,7 +48,7 @@ def build(args, veh):
         ctrl = Hierarchical.new(veh) if args.controller == "new" else Hierarchical.original(veh)
         bounds = tu.HIERARCHICAL_RANGES if args.objective == "lyapunov" else tu.HIERARCHICAL_WIDE
         space = tu.hierarchical_space(ctrl, bounds=bounds)
-    elif args.controller == "c1":
+    elif args.controller == "feedback_linearization":
         scenario = hj.scenarios.get(args.scenario or "parker_climb")
         ctrl = FeedbackLinearization.parker2007(veh)
         space = tu.feedback_linearization_space(veh)
@@ -64,8 +64,8 @@ def build(args, veh):
         )
     else:
         raise SystemExit(
-            f"unknown controller {args.controller!r}; choose new, original, c1, backstepping or "
-            "output_feedback."
+            f"unknown controller {args.controller!r}; choose new, original, feedback_linearization, "
+            "backstepping or output_feedback."
         )
     if args.duration:
         scenario = scenario.with_duration(
@@ -78,7 +78,7 @@ def build(args, veh):
 def objective(args, veh, scenario, key):
     """(training objective, held-out objective or None)."""
     if args.objective == "lyapunov":
-        if args.controller == "c1":
+        if args.controller == "feedback_linearization":
             raise SystemExit(
                 "the Lyapunov criterion is the hierarchical laws', for --controller new/original."
             )
@@ -206,12 +206,14 @@ def main(argv=None):
     p.add_argument(
         "--controller",
         default="new",
-        help="new | original (the thesis' hierarchical laws) | c1 (Parker et al.'s feedback linearization)"
-        " | backstepping (Sun et al.'s adaptive backstepping, S3 altitude_profile)"
+        help="new | original (the thesis' hierarchical laws) | feedback_linearization (Parker et al."
+        " 2007; c1 is accepted too) | backstepping (Sun et al.'s adaptive backstepping, altitude_profile)"
         " | output_feedback (Hou et al. 2015's output-feedback DSC, climb_output_feedback)",
     )
     p.add_argument(
-        "--scenario", default=None, help="fpa_step (default for new/original) | parker_climb (c1)"
+        "--scenario",
+        default=None,
+        help="fpa_step (default for new/original) | parker_climb (feedback_linearization)",
     )
     p.add_argument("--duration", type=float, default=None, help="shorten/lengthen the scenario (s)")
     p.add_argument("--objective", default="mean", help="mean | cvar | nominal | lyapunov")
@@ -254,8 +256,10 @@ def main(argv=None):
         )
     )
 
+    if args.controller == "c1":  # the earlier name
+        args.controller = "feedback_linearization"
     key = jax.random.key(args.seed)
-    preset = "parker2007" if args.controller == "c1" else "three_mode"
+    preset = "parker2007" if args.controller == "feedback_linearization" else "three_mode"
     veh = hj.presets.get(preset)
     ctrl, space, scenario = build(args, veh)
     obj, held = objective(args, veh, scenario, key)
