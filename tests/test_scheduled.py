@@ -212,3 +212,148 @@ def test_tuning_is_reproducible_by_key(sched2):
     r2 = tu.optimize(prob, steps=3, key=jax.random.key(5), progress=False)
     assert r1.history.cost == r2.history.cost
     assert r1.cost < r1.initial_cost
+
+
+# ------------------------------------------------------------------------- command limits
+def _lsim_commands(Aa, Kf, n, step, omega, zeta, j, ts, Bff, Dff):
+    """scipy reference for CommandLimits.command_histories: the closed loop driven by a
+    (prefiltered) step of output ``j``'s reference (through its integrator, ``Bff`` into the plant
+    states and ``Dff`` straight to the commands), simulated by scipy.signal.lsim."""
+    import scipy.signal
+
+    N, m = Aa.shape[0], Kf.shape[0]
+    b = np.zeros(N)
+    b[:n], b[n + j] = Bff[:, j], -1.0
+    if omega > 0:  # prefilter states (y_f, y_f') in front of the loop
+        A = np.zeros((N + 2, N + 2))
+        A[:N, :N] = Aa
+        A[:N, N] = b
+        A[N, N + 1] = 1.0
+        A[N + 1, N] = -(omega**2)
+        A[N + 1, N + 1] = -2 * zeta * omega
+        B = np.zeros((N + 2, 1))
+        B[N + 1, 0] = omega**2
+        Cu = np.hstack([-Kf, Dff[:, j : j + 1], np.zeros((m, 1))])
+        D = np.zeros((m, 1))
+    else:
+        A, B, Cu, D = Aa, b[:, None], -Kf, Dff[:, j : j + 1]
+    sys = scipy.signal.StateSpace(A, B, Cu, D)
+    t = np.concatenate([[0.0], ts])
+    _, y, _ = scipy.signal.lsim(sys, step * np.ones_like(t), t)
+    return y[1:]
+
+
+@pytest.fixture(scope="module")
+def random_loop():
+    rng = np.random.default_rng(7)
+    n, m, p = 5, 2, 2
+    A = rng.normal(size=(n, n)) - 2.0 * np.eye(n)
+    B = rng.normal(size=(n, m))
+    C = rng.normal(size=(p, n))
+    K = rng.normal(size=(m, n)) * 0.3
+    Ki = rng.normal(size=(m, p)) * 0.3
+    Aa = np.block([[A - B @ K, -B @ Ki], [C, np.zeros((p, p))]])
+    return Aa, np.hstack([K, Ki]), n
+
+
+@pytest.mark.parametrize("feedforward", [False, True], ids=["integrators", "reference-states"])
+def test_command_histories_match_scipy_lsim(random_loop, feedforward):
+    Aa, Kf, n = random_loop
+    m, p = Kf.shape[0], Aa.shape[0] - n
+    rng = np.random.default_rng(1)
+    Bff, Dff = (rng.normal(size=(n, p)), rng.normal(size=(m, p))) if feedforward else (None, None)
+    lim = tu.CommandLimits(steps=(2.0, 0.5), omega=(0.8, 0.0), zeta=(0.7, 0.0), horizon=4.0)
+    args = (None, None) if not feedforward else (jnp.asarray(Bff), jnp.asarray(Dff))
+    du = np.asarray(lim.command_histories(jnp.asarray(Aa), jnp.asarray(Kf), n, *args))
+    ts = lim.dt * np.arange(1, du.shape[1] + 1)
+    Bff = np.zeros((n, p)) if Bff is None else Bff
+    Dff = np.zeros((m, p)) if Dff is None else Dff
+    for j, (st, om, ze) in enumerate(zip(lim.steps, lim.omega, lim.zeta)):
+        ref = _lsim_commands(Aa, Kf, n, st, om, ze, j, ts, Bff, Dff)
+        np.testing.assert_allclose(du[j], ref, rtol=1e-6, atol=1e-9 * np.max(np.abs(ref)))
+
+
+def test_command_excess_and_its_gradient(random_loop):
+    Aa, Kf, n = random_loop
+    lim = tu.CommandLimits(steps=(2.0, 0.5), omega=(0.8, 0.0), zeta=(0.7, 0.0), horizon=4.0)
+    du = np.asarray(lim.command_histories(jnp.asarray(Aa), jnp.asarray(Kf), n))
+    u_trim, scale = np.array([0.3, -0.1]), np.array([0.2, 0.1])
+    peak = np.max(np.abs(du), axis=(0, 1))
+    lo, hi = u_trim - 0.5 * peak, u_trim + 0.5 * peak
+    u = du + u_trim
+    over = np.maximum(u - hi, 0.0) + np.maximum(lo - u, 0.0)
+    ref = lim.weight * lim.dt * np.sum((over / scale) ** 2)
+    f = lambda s: lim.excess(
+        jnp.asarray(Aa) + s * jnp.eye(Aa.shape[0]), jnp.asarray(Kf), n, u_trim, lo, hi, scale
+    )
+    assert ref > 0 and float(f(0.0)) == pytest.approx(ref, rel=1e-9)
+    wide = lim.excess(jnp.asarray(Aa), jnp.asarray(Kf), n, u_trim, lo - peak, hi + peak, scale)
+    assert float(wide) == 0.0
+    h = 1e-6
+    assert float(jax.grad(f)(0.0)) == pytest.approx(
+        (float(f(h)) - float(f(-h))) / (2 * h), rel=1e-5
+    )
+
+
+def test_envelope_cost_with_limits(parker, sched1):
+    vehs = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], parker)
+    cond = [hj.FlightCondition(mach=9.0, qbar=1500.0)]
+    plain = tu.linear_envelope_objective(sched1, vehs, cond)
+    mk = lambda lo, hi: tu.CommandLimits(
+        steps=(100.0, math.radians(0.5)), omega=(0.5, 0.0), zeta=(0.9, 0.0), lower=lo, upper=hi
+    )
+    wide = tu.linear_envelope_objective(sched1, vehs, cond, limits=mk((-10.0, -1.0), (10.0, 1.0)))
+    tight = tu.linear_envelope_objective(sched1, vehs, cond, limits=mk((0.1, -0.2), (0.5, 0.26)))
+    assert float(wide(sched1)) == pytest.approx(float(plain(sched1)), rel=1e-12)
+    assert float(tight(sched1)) > float(plain(sched1)) + 1.0
+    # the trim commands at the evaluation point are those of the trim
+    tp = hj.trim(parker, cond[0])
+    np.testing.assert_allclose(np.asarray(tight.u_trim[0, 0]), [tp.u.Phi, tp.u.delta_e], rtol=1e-9)
+    with pytest.raises(ValueError, match="one manoeuvre each"):
+        tu.linear_envelope_objective(
+            sched1, vehs, cond, limits=tu.CommandLimits(steps=(1.0,), omega=(0.0,), zeta=(0.0,))
+        )
+    with pytest.raises(ValueError, match="one entry per tracked output"):
+        tu.CommandLimits(steps=(1.0, 2.0), omega=(0.0,), zeta=(0.0, 0.0))
+    with pytest.raises(ValueError, match="must be below"):
+        tu.CommandLimits(
+            steps=(1.0,), omega=(0.0,), zeta=(0.0,), lower=(1.0, 0.0), upper=(0.5, 1.0)
+        )
+
+
+@pytest.mark.parametrize("op", ["initial", "reference"])
+def test_linear_command_history_matches_nonlinear_simulation(parker, op):
+    """The envelope objective's model of the closed loop (through the integrators only, or also
+    through the V state for operating_point="reference") against a simulation of a small
+    prefiltered speed step on the nonlinear vehicle with the same controller."""
+    import dataclasses
+
+    cond = hj.FlightCondition(mach=9.0, qbar=1500.0)
+    ctrl = ScheduledLQI.design(parker, [cond], operating_point=op)
+    vehs = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], parker)
+    lim = tu.CommandLimits(steps=(2.0, 0.0), omega=(0.5, 0.0), zeta=(0.9, 0.0), horizon=6.0, dt=0.1)
+    obj = tu.linear_envelope_objective(ctrl, vehs, [cond], limits=lim)
+    A, B, C = obj.A[0, 0], obj.B[0, 0], obj.C[0, 0]
+    K, Ki = ctrl.K[0], ctrl.K_i[0]
+    n, p = A.shape[0], C.shape[0]
+    Aa = jnp.block([[A - B @ K, -B @ Ki], [C, jnp.zeros((p, p))]])
+    E = jnp.asarray(ctrl.reference_selection())
+    du = lim.command_histories(Aa, jnp.concatenate([K, Ki], 1), n, B @ K @ E, K @ E)[0]
+    tp = hj.trim(parker, cond)
+    ref = hj.references.PrefilteredSteps(
+        h0=tp.x.h, V0=tp.x.V, h_steps=(0.0,), h_times=(0.0,), V_steps=(2.0,), V_times=(0.0,),
+        omega=0.5, zeta=0.9,
+    )  # fmt: skip
+    sc = dataclasses.replace(
+        hj.scenarios.get("fpa_step"), preset="parker2007", condition=cond, reference=ref,
+        duration=6.0, n_save=61, limits=(),
+    )  # fmt: skip
+    r = hj.simulate(parker, ctrl, sc)
+    u = np.stack([np.asarray(r.u_cmd.Phi), np.asarray(r.u_cmd.delta_e)], -1)[1:] - np.asarray(
+        [tp.u.Phi, tp.u.delta_e]
+    )
+    du = np.asarray(du)
+    peak = np.max(np.abs(du), axis=0)
+    assert np.all(peak > 0)
+    # 0.1-0.2 % measured; the other operating point's model is off by 66-120 %
+    np.testing.assert_allclose(u / peak, du / peak, atol=0.01)

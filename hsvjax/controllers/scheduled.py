@@ -19,6 +19,15 @@ The operating point about which the LQI's deviations are taken is the run's own 
 controller state keeps it, as :class:`hsvjax.controllers.OpenLoop` keeps the trim inputs); the
 error integrators take up the change of trim as the vehicle moves through the envelope, as they do
 for the fixed-point LQI. On a one-point schedule both controllers are exactly the fixed ones.
+
+That is fragile over a wide envelope: across the Parker et al. 2007 climb the speed grows by
+2400 ft/s, so ``K(s) (x - x_0)`` grows to hundreds of times the command range and the integrators
+carry the opposite; as ``K(s)`` changes along the schedule the two no longer cancel (the hidden
+coupling term of gain scheduling), and a tuned schedule with larger gains departs. With
+``operating_point="reference"`` the tracked states that are also fed back (V, and h where it is)
+are taken as deviations from the reference instead (``V - V_r``), which removes the term; the
+linear envelope objective models the reference's extra path through ``K`` (
+:class:`hsvjax.tuning.LinearEnvelopeCost`).
 """
 
 from __future__ import annotations
@@ -174,7 +183,9 @@ class ScheduledLQI(Controller):
     ``u = u_0 - K(s) (x - x_0) - K_i(s) z``, ``dz/dt = y - r``, with ``K(s) = sum_i w_i(s) K_i``
     the interpolated gains at the measured flight condition ``s`` (:class:`AbstractScheduling` of
     the measured h, V), ``x_0``, ``u_0`` the run's initial trim (controller state) and ``z`` the
-    tracking-error integrals. The per-point design model (reduced linearization ``A``, ``B``, ``C``
+    tracking-error integrals. With ``operating_point="reference"`` the entries of ``x_0`` of the
+    tracked states that are fed back (V; h if tracked) are the reference's instead (module notes):
+    ``u = u_0 - K(s) (x - x_0 - E (r - y_0)) - K_i(s) z`` with ``E`` :meth:`reference_selection`. The per-point design model (reduced linearization ``A``, ``B``, ``C``
     at each design point, states as :class:`LQI`) is kept, so :meth:`with_weights` redesigns every
     point with new Riccati weights (differentiably, through :func:`hsvjax.lqr`).
 
@@ -192,8 +203,14 @@ class ScheduledLQI(Controller):
     base: LQI
     scheduling: AbstractScheduling
     interpolation: AbstractInterpolation
+    operating_point: str = eqx.field(static=True, default="initial")
 
     def __check_init__(self):
+        if self.operating_point not in ("initial", "reference"):
+            raise ValueError(
+                f"ScheduledLQI: operating_point must be 'initial' or 'reference', got "
+                f"{self.operating_point!r}."
+            )
         P = self.points.shape[0]
         for name in ("K", "K_i", "A", "B", "C"):
             if jnp.shape(getattr(self, name))[0] != P:
@@ -215,11 +232,15 @@ class ScheduledLQI(Controller):
         Qi=None,
         tracked=("V", "gamma"),
         inputs=("Phi_c", "delta_e_c"),
+        operating_point: str = "initial",
     ):
         """Trim and linearize the design vehicle ``veh`` at each :class:`hsvjax.FlightCondition` of
         ``conditions`` and design an LQI at each (Bryson weights by default; ``Q``, ``R``, ``Qi``
         as in :meth:`LQI.design`, one set for all points, or with a leading design-point axis).
-        ``scheduling`` default :class:`MachQbar`; ``interpolation`` default :class:`NormalizedRBF`."""
+        ``scheduling`` default :class:`MachQbar`; ``interpolation`` default :class:`NormalizedRBF`.
+        ``operating_point``: ``"initial"`` (deviations from the run's initial trim; on one point
+        exactly the fixed :class:`LQI`) or ``"reference"`` (the tracked states' deviations from the
+        reference; recommended for flight across the envelope, module notes)."""
         conditions = list(conditions)
         if not conditions or not all(isinstance(c, FlightCondition) for c in conditions):
             raise ValueError(
@@ -258,7 +279,19 @@ class ScheduledLQI(Controller):
             base=ctrls[0],
             scheduling=scheduling,
             interpolation=interpolation,
+            operating_point=operating_point,
         )
+
+    def reference_selection(self) -> np.ndarray:
+        """``E`` (n, p): which feedback state follows which tracked output's reference (all zero
+        for ``operating_point="initial"``)."""
+        base = self.base
+        E = np.zeros((len(base.state_names), len(base.tracked)))
+        if self.operating_point == "reference":
+            for j, t in enumerate(base.tracked):
+                if t in base.state_names:
+                    E[base.state_names.index(t), j] = 1.0
+        return E
 
     # --------------------------------------------------------------------------- weights
     @property
@@ -316,6 +349,11 @@ class ScheduledLQI(Controller):
             [xc["u0"][idx[n[:-2] if n.endswith("_c") else n]] for n in base.input_names]
         )
         dx = base._feedback_state(y) - xc["x0"]
+        E = self.reference_selection()
+        if E.any():
+            # tracked states fed back: deviation from the reference, not from the initial trim
+            yt, rt = base._tracked_outputs(y, r)
+            dx = jnp.where(E.any(axis=1), jnp.asarray(E) @ (yt - rt), dx)
         u = u_op - K @ dx
         if base.integral:
             u = u - K_i @ xc["z"]

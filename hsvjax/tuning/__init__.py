@@ -65,6 +65,7 @@ from .risk import CVaR as CVaR
 from .risk import Mean as Mean
 from .risk import WorstCase as WorstCase
 from .risk import cvar as cvar
+from .schedules import CommandLimits as CommandLimits
 from .schedules import LinearEnvelopeCost as LinearEnvelopeCost
 from .schedules import linear_envelope_objective as linear_envelope_objective
 from .schedules import scheduled_hierarchical_space as scheduled_hierarchical_space

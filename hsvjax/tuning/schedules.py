@@ -14,6 +14,13 @@
   closed-loop spectral abscissa. It costs linear algebra only (no simulation), so hundreds of
   evaluations take seconds: the objective for comparing optimisers as the number of gains grows.
   Validate tuned schedules in simulation (:class:`hsvjax.tuning.SimulationCost`).
+* :class:`CommandLimits` -- an optional term of that cost for the actuator limits the linear model
+  does not have: the command histories of the given manoeuvres (steps of the sizes the controller
+  must fly, optionally through the reference prefilter), each added to its trim command and
+  compared with the vehicle's limits; the time integral of the squared excess, normalised by the
+  Bryson command sizes, is added to each point's cost. Without it, the quadratic cost rewards
+  high gains that ask for far more than the elevator and fuel ratio can give, and a schedule tuned
+  on it departs in nonlinear flight (saturation, integrator wind-up).
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from .spaces import HIERARCHICAL_WIDE, GainSpace
 __all__ = [
     "scheduled_lqi_space",
     "scheduled_hierarchical_space",
+    "CommandLimits",
     "LinearEnvelopeCost",
     "linear_envelope_objective",
 ]
@@ -119,6 +127,96 @@ def _quadratic_cost(Ac, M, X0):
     return jnp.real(jnp.trace(Z.T @ Y @ Z)), jnp.max(jnp.real(lam))
 
 
+class CommandLimits(eqx.Module):
+    """Manoeuvres whose command histories must stay within the actuator limits (module notes), one
+    per tracked output of the controller, in its order: ``steps`` the step size of each (plant
+    units: ft/s for V, rad for gamma, ft for h), ``omega`` (rad/s) and ``zeta`` the second-order
+    reference prefilter of each (``omega = 0``: an unfiltered step), simulated over ``horizon``
+    seconds at the exact discretisation step ``dt``. ``weight`` multiplies the normalised excess
+    integral (1/s) in each point's cost. ``margin`` (in the limits' units, per input) shrinks the
+    limits from both sides. ``lower`` / ``upper`` (per input, (Phi, rad)) give the limits; left
+    ``None``, each vehicle's own (``Phi_min``/``Phi_max``, ``de_min``/``de_max``). A scenario's
+    tighter limits go here rather than onto the vehicles, whose trims at the evaluation points
+    must not be bound by them."""
+
+    steps: tuple = eqx.field(static=True)
+    omega: tuple = eqx.field(static=True)
+    zeta: tuple = eqx.field(static=True)
+    horizon: float = eqx.field(static=True, default=20.0)
+    dt: float = eqx.field(static=True, default=0.05)
+    weight: float = eqx.field(static=True, default=10.0)
+    margin: tuple = eqx.field(static=True, default=(0.0, 0.0))
+    lower: tuple | None = eqx.field(static=True, default=None)
+    upper: tuple | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        for name, b in (("lower", self.lower), ("upper", self.upper), ("margin", self.margin)):
+            if b is not None and len(b) != 2:
+                raise ValueError(
+                    f"CommandLimits: {name} needs one value per command (Phi, delta_e); got {b}."
+                )
+        if self.lower is not None and self.upper is not None:
+            if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
+                raise ValueError(
+                    f"CommandLimits: lower {self.lower} must be below upper {self.upper}."
+                )
+        p = len(self.steps)
+        if len(self.omega) != p or len(self.zeta) != p:
+            raise ValueError(
+                f"CommandLimits: steps, omega and zeta need one entry per tracked output; got "
+                f"{len(self.steps)}, {len(self.omega)}, {len(self.zeta)}."
+            )
+        if any(o < 0 for o in self.omega) or any(z < 0 for z in self.zeta):
+            raise ValueError("CommandLimits: omega and zeta must be >= 0 (omega 0: no prefilter).")
+        if not (self.horizon > 0 and 0 < self.dt < self.horizon):
+            raise ValueError(
+                f"CommandLimits: need horizon > dt > 0; got horizon {self.horizon}, dt {self.dt}."
+            )
+        if not self.weight >= 0:
+            raise ValueError(f"CommandLimits: weight must be >= 0, got {self.weight}.")
+
+    def command_histories(self, Aa, Kf, n, Bff=None, Dff=None):
+        """Command deviations ``(p, T, m)`` of the closed loop ``Aa`` (plant states first, then the
+        ``p`` error integrals, ``n`` plant states) with ``u = -Kf xi + Dff r``, reference input
+        ``Bff r`` to the plant states (both zero by default: the reference enters through the
+        integrators only), for each manoeuvre from rest, at times ``dt, 2 dt, ... horizon``."""
+        N = Aa.shape[-1]
+        p, m = N - n, Kf.shape[0]
+        nt = int(round(self.horizon / self.dt))
+        Bff = jnp.zeros((n, p), dtype=Aa.dtype) if Bff is None else Bff
+        Dff = jnp.zeros((m, p), dtype=Aa.dtype) if Dff is None else Dff
+
+        def one(j):
+            # states: xi (N), prefilter output and rate, a constant 1; r_j = x[src] * gain
+            Ah = jnp.zeros((N + 3, N + 3), dtype=Aa.dtype).at[:N, :N].set(Aa)
+            step, om, ze = self.steps[j], self.omega[j], self.zeta[j]
+            if om > 0:
+                src, gain = N, 1.0
+                Ah = Ah.at[N, N + 1].set(1.0)
+                Ah = Ah.at[N + 1, N].set(-(om**2)).at[N + 1, N + 1].set(-2.0 * ze * om)
+                Ah = Ah.at[N + 1, N + 2].set(om**2 * step)
+            else:
+                src, gain = N + 2, step
+            Ah = Ah.at[:n, src].set(gain * Bff[:, j]).at[n + j, src].set(-gain)
+            Phi = jax.scipy.linalg.expm(Ah * self.dt)
+            x0 = jnp.zeros(N + 3, dtype=Aa.dtype).at[N + 2].set(1.0)
+
+            def f(x, _):
+                x = Phi @ x
+                return x, -Kf @ x[:N] + Dff[:, j] * (gain * x[src])
+
+            return jax.lax.scan(f, x0, None, length=nt)[1]
+
+        return jnp.stack([one(j) for j in range(p)])
+
+    def excess(self, Aa, Kf, n, u_trim, lo, hi, u_scale, Bff=None, Dff=None):
+        """The normalised excess integral over the manoeuvres (module notes)."""
+        u = self.command_histories(Aa, Kf, n, Bff, Dff) + u_trim
+        mg = jnp.asarray(self.margin, dtype=u.dtype)
+        over = jax.nn.relu(u - (hi - mg)) + jax.nn.relu((lo + mg) - u)
+        return self.weight * self.dt * jnp.sum((over / u_scale) ** 2)
+
+
 class LinearEnvelopeCost(eqx.Module):
     """The linear envelope objective ``(ctrl, key) -> cost`` (module notes). Arrays: ``A`` (N, E, n,
     n), ``B`` (N, E, n, m), ``C`` (N, E, p, n) -- the reduced linearizations of N vehicles at E
@@ -127,7 +225,9 @@ class LinearEnvelopeCost(eqx.Module):
     (and the size of each unit step); ``effort`` the weight of the squared command change,
     normalised by ``u_scale`` (m,); ``abscissa`` the spectral abscissa (1/s) beyond which the
     stability penalty grows (``penalty`` per 0.01 1/s). ``risk`` aggregates the per-vehicle means
-    over the evaluation points (default :class:`~hsvjax.tuning.Mean`)."""
+    over the evaluation points (default :class:`~hsvjax.tuning.Mean`). ``limits`` (optional, a
+    :class:`CommandLimits`) adds the actuator-limit term; it needs ``u_trim`` (N, E, m), the trim
+    commands at each point, and ``u_min`` / ``u_max`` (N, m), each vehicle's limits."""
 
     A: jax.Array
     B: jax.Array
@@ -139,15 +239,34 @@ class LinearEnvelopeCost(eqx.Module):
     abscissa: float = -0.02
     penalty: float = 100.0
     risk: AbstractRisk = Mean()
+    limits: CommandLimits | None = None
+    u_trim: jax.Array | None = None
+    u_min: jax.Array | None = None
+    u_max: jax.Array | None = None
+
+    def __check_init__(self):
+        if self.limits is not None and any(
+            a is None for a in (self.u_trim, self.u_min, self.u_max)
+        ):
+            raise ValueError(
+                "LinearEnvelopeCost: limits need u_trim, u_min and u_max (build the cost with "
+                "linear_envelope_objective(..., limits=CommandLimits(...)))."
+            )
 
     def per_point(self, ctrl):
         """Cost of each vehicle at each evaluation point, (N, E)."""
-        N, E, n, _ = self.A.shape
-        p = self.C.shape[-2]
-        flat = lambda a: a.reshape((N * E,) + a.shape[2:])
+        N, n_e, n, _ = self.A.shape
+        p, m = self.C.shape[-2], self.B.shape[-1]
+        E = jnp.asarray(ctrl.reference_selection(), dtype=self.A.dtype)
+        flat = lambda a: a.reshape((N * n_e,) + a.shape[2:])
+        if self.limits is None:
+            lim = (jnp.zeros((N, n_e, m)),) * 3
+        else:
+            per = lambda a: jnp.broadcast_to(a[:, None, :], (N, n_e, m))
+            lim = (self.u_trim, per(self.u_min), per(self.u_max))
 
         def one(args):
-            A, B, C, s = args
+            A, B, C, s, u_trim, lo, hi = args
             w = ctrl.interpolation.weights(ctrl.points, s)
             K = jnp.tensordot(w, ctrl.K, axes=1)
             Ki = jnp.tensordot(w, ctrl.K_i, axes=1)
@@ -155,31 +274,45 @@ class LinearEnvelopeCost(eqx.Module):
             Kf = jnp.concatenate([K, Ki], axis=1) / self.u_scale[:, None]
             Cz = jnp.concatenate([C, jnp.zeros((p, p))], axis=1) / self.error_scale[:, None]
             M = Cz.T @ Cz + self.effort * Kf.T @ Kf
-            # unit steps in each tracked output: xi0 = Aa^-1 [0; -I] r, r = error_scale e_j
-            Br = jnp.concatenate([jnp.zeros((n, p)), -jnp.diag(self.error_scale)], axis=0)
+            # unit steps in each tracked output: xi0 = Aa^-1 [B K E; -I] r, r = error_scale e_j
+            # (E: the states that follow the reference, ScheduledLQI.reference_selection)
+            BKE = B @ K @ E
+            Br = jnp.concatenate([BKE, -jnp.eye(p)], axis=0) * self.error_scale[None, :]
             xi0 = jnp.linalg.solve(Aa, Br)
             J, a = _quadratic_cost(Aa, M, xi0)
             pen = self.penalty * jax.nn.softplus((a - self.abscissa) / 0.01)
             ok = (a < 0.0) & jnp.isfinite(J) & (J > 0)
+            if self.limits is not None:
+                Kc = jnp.concatenate([K, Ki], axis=1)
+                ex = self.limits.excess(Aa, Kc, n, u_trim, lo, hi, self.u_scale, BKE, K @ E)
+                J = J + jnp.where(ok, ex, 0.0)
             return jnp.where(ok, J, 1e3) + pen
 
-        return jax.lax.map(
-            one, (flat(self.A), flat(self.B), flat(self.C), flat(self.coords))
-        ).reshape(N, E)
+        args = (flat(self.A), flat(self.B), flat(self.C), flat(self.coords)) + tuple(map(flat, lim))
+        return jax.lax.map(one, args).reshape(N, n_e)
 
     def __call__(self, ctrl, key=None):
         return self.risk(jnp.mean(self.per_point(ctrl), axis=1))
 
 
 def linear_envelope_objective(
-    ctrl, vehicles, conditions, *, risk: AbstractRisk | None = None, error_scale=None, **kwargs
+    ctrl,
+    vehicles,
+    conditions,
+    *,
+    risk: AbstractRisk | None = None,
+    error_scale=None,
+    limits: CommandLimits | None = None,
+    **kwargs,
 ) -> LinearEnvelopeCost:
     """Build a :class:`LinearEnvelopeCost` for the :class:`hsvjax.controllers.ScheduledLQI` ``ctrl``:
     trim each vehicle of the batch ``vehicles`` (leading axis; e.g. from
     :meth:`hsvjax.uncertainty.Model.sample_vehicles`) at each :class:`hsvjax.FlightCondition` of
     ``conditions`` and linearize it there (inputs and tracked outputs of the controller).
-    ``error_scale`` default: 10 ft/s for V, 1 deg for gamma, 100 ft for h. Raises ``ValueError``
-    when a vehicle cannot be trimmed at a condition (drop that condition)."""
+    ``error_scale`` default: 10 ft/s for V, 1 deg for gamma, 100 ft for h. ``limits`` (a
+    :class:`CommandLimits`) adds the actuator-limit term, with each vehicle's trim commands and its
+    limits (``Phi_min``/``Phi_max``, ``de_min``/``de_max``). Raises ``ValueError`` when a vehicle
+    cannot be trimmed at a condition (drop that condition)."""
     base = ctrl.base
     names = base.state_names
     default = dict(V=10.0, gamma=math.radians(1.0), h=100.0)
@@ -201,6 +334,7 @@ def linear_envelope_objective(
             lin.B[idx, :],
             lin.C[:, idx],
             ctrl.scheduling(tp.x.h, tp.x.V),
+            jnp.stack([tp.u.Phi, tp.u.delta_e]),
             tp.converged,
         )
 
@@ -213,7 +347,17 @@ def linear_envelope_objective(
     batch = jax.tree_util.tree_map(
         lambda *xs: jnp.stack([jnp.asarray(x, dtype=float) for x in xs]), *conditions
     )
-    A, B, C, S, ok = eqx.filter_jit(
+    if limits is not None and len(limits.steps) != len(base.tracked):
+        raise ValueError(
+            f"linear_envelope_objective: limits give {len(limits.steps)} manoeuvres; the "
+            f"controller tracks {base.tracked}, one manoeuvre each."
+        )
+    if limits is not None and tuple(base.input_names) != ("Phi_c", "delta_e_c"):
+        raise ValueError(
+            "linear_envelope_objective: limits are for controllers commanding (Phi_c, delta_e_c); "
+            f"this one commands {base.input_names}."
+        )
+    A, B, C, S, U, ok = eqx.filter_jit(
         jax.vmap(jax.vmap(lin_one, in_axes=(None, 0)), in_axes=(0, None))
     )(vehicles, batch)
     bad = ~np.asarray(ok)
@@ -230,5 +374,18 @@ def linear_envelope_objective(
         error_scale=es,
         u_scale=us,
         risk=Mean() if risk is None else risk,
+        limits=limits,
+        u_trim=None if limits is None else U,
+        u_min=None if limits is None else _limits_of(vehicles, limits.lower, "Phi_min", "de_min"),
+        u_max=None if limits is None else _limits_of(vehicles, limits.upper, "Phi_max", "de_max"),
         **kwargs,
     )
+
+
+def _limits_of(vehicles, given, phi: str, de: str):
+    """(N, 2) limits of the fuel ratio and the elevator of a vehicle batch (``given`` if not None)."""
+    N = jnp.shape(vehicles.m)[0] if jnp.ndim(vehicles.m) else 1
+    if given is not None:
+        return jnp.broadcast_to(jnp.asarray(given, dtype=float), (N, 2))
+    a, b = (jnp.asarray(getattr(vehicles, f), dtype=float) for f in (phi, de))
+    return jnp.stack([jnp.broadcast_to(a, (N,)), jnp.broadcast_to(b, (N,))], axis=-1)
