@@ -134,3 +134,28 @@ def test_checkpoints_for_counts_the_steps():
     assert n == int(res.num_steps) + 16
     with pytest.raises(ValueError, match="no SimulationCost"):
         tu.checkpoints_for(tu.Problem(prob.space, ctrl, lambda c, k=None: 0.0))
+
+
+def test_auto_sizes_reverse_checkpoints():
+    """Auto's reverse mode stores the run's steps (checkpoints_for) instead of diffrax's default;
+    problems without a simulation keep the default. (The resolution only: the gradient itself does
+    not depend on the checkpoint count, and its compile is the expensive part.)"""
+    from hsvjax.tuning.gradients import _sized, _with_fallback
+
+    prob = _problem()
+    n = tu.checkpoints_for(prob)
+    mode = _with_fallback(
+        prob, tu.Auto(max_forward=0), prob.space.params(), False, lambda a, s, m: m
+    )[1]
+    assert isinstance(mode, tu.Reverse) and mode.checkpoints == n
+    fixed = _with_fallback(
+        prob, tu.Auto(max_forward=0, checkpoints=None), prob.space.params(), False, lambda *a: 0
+    )[1]
+    assert fixed.checkpoints is None
+    assert isinstance(
+        _with_fallback(prob, tu.Auto(), prob.space.params(), False, lambda *a: 0)[1], tu.Forward
+    )
+    plain = tu.Problem(prob.space, prob.ctrl, lambda c, k=None: 0.0)
+    assert _sized(tu.Auto(), tu.Reverse(), plain, None, None).checkpoints is None
+    with pytest.raises(ValueError, match="'auto'"):
+        tu.Auto(checkpoints="many")

@@ -115,16 +115,26 @@ class Reverse(AbstractGradientMode):
 
 class Auto(AbstractGradientMode):
     """:class:`Forward` for at most ``max_forward`` free parameters (scalar entries), else
-    :class:`Reverse` (with ``checkpoints``); always reverse under a line-search optimiser. The
-    default 6 is about where the two modes cost the same on the γ-step tuning problem of
-    ``tuning/optimize_gains.py`` (measured by ``benchmarks/gradient_cost.py``)."""
+    :class:`Reverse`; always reverse under a line-search optimiser. The default 6 is about where
+    the two modes cost the same on the γ-step tuning problem of ``tuning/optimize_gains.py``
+    (measured by ``benchmarks/gradient_cost.py``). ``checkpoints`` of the reverse mode: ``"auto"``
+    (default) sizes them to the problem's runs by :func:`checkpoints_for` when the gradient is
+    first taken (one extra forward simulation, compiled once; halves the reverse-mode cost against
+    diffrax's default on the 32-parameter benchmark), an int fixes them, ``None`` leaves diffrax's
+    default."""
 
     max_forward: int = 6
-    checkpoints: int | None = None
+    checkpoints: int | str | None = "auto"
+
+    def __check_init__(self):
+        if isinstance(self.checkpoints, str) and self.checkpoints != "auto":
+            raise ValueError(
+                f"Auto(checkpoints={self.checkpoints!r}): give 'auto', a positive int or None."
+            )
 
     def resolve(self, n_params, line_search=False):
         if line_search or n_params > self.max_forward:
-            return Reverse(self.checkpoints)
+            return Reverse(None if self.checkpoints == "auto" else self.checkpoints)
         return Forward()
 
     def prepare(self, problem):
@@ -144,9 +154,10 @@ def value_and_grad(
     return _with_fallback(
         problem,
         gradient,
-        _n_params(params),
+        params,
         False,
         lambda arrays, static, mode: _value_and_grad(params, key, arrays, static, mode),
+        key,
     )[0]
 
 
@@ -198,15 +209,34 @@ def _forward_unsupported(err: Exception) -> bool:
     return isinstance(err, TypeError) and "custom_vjp" in str(err)
 
 
-def _with_fallback(problem, gradient, n_params, line_search, call):
+def _has_simulation(problem) -> bool:
+    is_cost = lambda x: isinstance(x, SimulationCost)
+    return any(is_cost(x) for x in jax.tree_util.tree_leaves(problem, is_leaf=is_cost))
+
+
+def _sized(chooser, mode, problem, params, key):
+    """``mode`` with its checkpoints sized by :func:`checkpoints_for` where ``chooser`` is an
+    :class:`Auto` asking for that and the problem simulates."""
+    if (
+        isinstance(chooser, Auto)
+        and chooser.checkpoints == "auto"
+        and isinstance(mode, Reverse)
+        and _has_simulation(problem)
+    ):
+        return Reverse(checkpoints_for(problem, params, key))
+    return mode
+
+
+def _with_fallback(problem, gradient, params, line_search, call, key=None):
     """``call(arrays, static, mode)`` in the resolved mode; under :class:`Auto`, a forward mode that
-    the objective cannot take falls back to reverse. Returns ``(output, mode, arrays, static)``."""
+    the objective cannot take falls back to reverse, and reverse mode gets checkpoints sized to the
+    runs. Returns ``(output, mode, arrays, static)``."""
     if gradient is not None and not isinstance(gradient, AbstractGradientMode):
         raise TypeError(
             f"gradient must be hj.tuning.Forward(), Reverse() or Auto(), got {gradient!r}."
         )
     chooser = Auto() if gradient is None else gradient
-    mode = chooser.resolve(n_params, line_search)
+    mode = _sized(chooser, chooser.resolve(_n_params(params), line_search), problem, params, key)
     arrays, static = eqx.partition(mode.prepare(problem), eqx.is_array)
     try:
         return call(arrays, static, mode), mode, arrays, static
@@ -215,7 +245,7 @@ def _with_fallback(problem, gradient, n_params, line_search, call):
             isinstance(chooser, Auto) and isinstance(mode, Forward) and _forward_unsupported(err)
         ):
             raise
-    mode = Reverse(chooser.checkpoints)
+    mode = _sized(chooser, chooser.resolve(10**9), problem, params, key)
     arrays, static = eqx.partition(mode.prepare(problem), eqx.is_array)
     return call(arrays, static, mode), mode, arrays, static
 

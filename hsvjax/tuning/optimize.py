@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .gradients import AbstractGradientMode, _n_params, _with_fallback
+from .gradients import AbstractGradientMode, _with_fallback
 from .problem import Problem
 from .spaces import GainSpace
 
@@ -226,9 +226,10 @@ def optimize(
             out, mode, arrays, static = _with_fallback(
                 problem,
                 gradient,
-                _n_params(params),
+                params,
                 line_search,
                 lambda a, s_, m: _step(params, state, k, a, s_, opt, m),
+                k,
             )
         else:
             out = _step(params, state, k, arrays, static, opt, mode)
