@@ -159,3 +159,18 @@ def test_auto_sizes_reverse_checkpoints():
     assert _sized(tu.Auto(), tu.Reverse(), plain, None, None).checkpoints is None
     with pytest.raises(ValueError, match="'auto'"):
         tu.Auto(checkpoints="many")
+
+
+def test_gradient_cost_ratio():
+    """The alternating-timing ratio of a cheap problem whose gradient costs about as much as its
+    value: positive and finite, mode resolution as in tuning; bad input."""
+    import jax.numpy as jnp
+
+    prob = _problem()
+    quad = tu.Problem(
+        prob.space, prob.ctrl, lambda c, k=None: jnp.sum(c.gains.K1**2 + c.gains.K2**2)
+    )
+    t_eval, ratio = tu.gradient_cost_ratio(quad, pairs=5)
+    assert t_eval > 0 and 0 < ratio < 1e3
+    with pytest.raises(ValueError, match="pairs"):
+        tu.gradient_cost_ratio(quad, pairs=0)

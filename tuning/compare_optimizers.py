@@ -50,7 +50,7 @@ LABELS = {"gradient": "Adam", "l-bfgs": "L-BFGS", "random": "random search", "cm
 BUDGET = {4: 150, 30: 300, 100: 400}
 #: reverse mode at every size: on this objective a forward-mode gradient of even 4 parameters
 #: costs about 17 evaluations (the Riccati polish is differentiated per direction), reverse about 2.
-GRADIENT = tu.Reverse() if hasattr(tu, "Reverse") else None
+GRADIENT = tu.Reverse()
 
 
 def design_conditions(size):
@@ -163,35 +163,6 @@ def cma_es(prob, budget, seed, loss, sigma0=1.0):
     return costs, best, gains, time.perf_counter() - t0
 
 
-def calibrate(prob, loss_j, arrays, pairs: int = 15):
-    """(one evaluation's wall, a gradient step's cost in evaluations).
-
-    The gradient (``value_and_grad`` in the mode the runs use, jitted as the optimiser's step) and
-    the evaluation are timed in alternation, ``pairs`` times after compilation, and the ratio is the
-    median of the per-pair ratios: load from other jobs slows both members of a pair alike, so the
-    ratio stays steady on a shared machine where in-run wall times do not.
-    """
-    p0 = prob.space.params()
-    static = eqx.partition(prob, eqx.is_array)[1]
-
-    @eqx.filter_jit
-    def vg(p, a):
-        return tu.value_and_grad(eqx.combine(a, static), p, gradient=GRADIENT)
-
-    jax.block_until_ready(loss_j(p0, arrays))
-    jax.block_until_ready(vg(p0, arrays))
-    t_e, r = [], []
-    for _ in range(pairs):
-        t = time.perf_counter()
-        jax.block_until_ready(loss_j(p0, arrays))
-        te = time.perf_counter() - t
-        t = time.perf_counter()
-        jax.block_until_ready(vg(p0, arrays))
-        r.append((time.perf_counter() - t) / te)
-        t_e.append(te)
-    return statistics.median(t_e), statistics.median(r)
-
-
 def _trace(units, result, wall):
     """(units, costs, best-so-far, wall, gains list) of a tuning or random-search run."""
     h = result.history
@@ -208,7 +179,7 @@ def run_size(setup, size, args):
     arrays, static = eqx.partition(prob0, eqx.is_array)
     loss_j = eqx.filter_jit(lambda p, a: eqx.combine(a, static).loss(p))
     p0 = prob0.space.params()
-    t_fwd, ratio = calibrate(prob0, loss_j, arrays)
+    t_fwd, ratio = tu.gradient_cost_ratio(prob0, gradient=GRADIENT)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
     budget = int(round(args.budget_scale * BUDGET[size]))
     # every gradient step is charged `ratio` evaluations, so the budget holds budget / ratio steps

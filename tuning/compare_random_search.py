@@ -5,8 +5,9 @@
 
 Same controller, objective and training ensemble for both methods (per seed a fresh training
 ensemble; both methods see the same one). The budget is counted in *evaluation equivalents*: one
-random sample is one objective evaluation; one gradient step costs its measured wall time divided
-by the measured wall time of one (jitted) objective evaluation. The final gains of every run are
+random sample is one objective evaluation; one gradient step costs the gradient's cost ratio to
+one (jitted) objective evaluation, measured before the runs by alternating timings
+(:func:`hsvjax.tuning.gradient_cost_ratio`, steady under load). The final gains of every run are
 validated on a held-out ensemble (for the Lyapunov criterion: a finer condition grid). Writes
 ``results.json``, ``table.md`` and ``convergence.png`` to ``--out`` (default ``out/compare``).
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -83,19 +85,6 @@ def _grid(veh, n):
     return _GRIDS[n]
 
 
-def measure_costs(prob, lr):
-    """(seconds per objective evaluation, seconds per gradient step), after compilation."""
-    g0 = {k: np.asarray(v) for k, v in prob.space.initial.items()}
-    tu.evaluate(prob, g0)
-    t_fwd = []
-    for _ in range(3):
-        t = time.perf_counter()
-        tu.evaluate(prob, g0)
-        t_fwd.append(time.perf_counter() - t)
-    r = tu.optimize(prob, tu.default_optimizer(lr), steps=4, progress=False, patience=100)
-    return statistics.median(t_fwd), statistics.median(r.history.wall[1:])
-
-
 def best_at(units, best, frac_budget):
     """Best cost reached within a budget (evaluation equivalents)."""
     ok = units <= frac_budget + 1e-9
@@ -104,13 +93,13 @@ def best_at(units, best, frac_budget):
 
 def run_case(case, args):
     prob0, _, opts, batch = setup(case, args, 0)
-    t_fwd, t_grad = measure_costs(prob0, opts["lr"])
-    ratio = t_grad / t_fwd
+    # a gradient step is charged the gradient's cost in evaluations, measured by alternating timings
+    # before the runs (tu.gradient_cost_ratio): steady under load, unlike in-run wall times
+    t_fwd, ratio = tu.gradient_cost_ratio(prob0)
+    t_grad = ratio * t_fwd
     budget = int(round(args.budget_scale * dict(zip(CASES, (600, 600, 600, 300)))[case]))
     starts = int(round(opts["starts_frac"] * budget))
-    # plan 1.5x the steps the measured ratio allows; the accounting below truncates at the budget
-    # using the step costs measured during the run (they change with the gains)
-    steps = max(1, int(1.5 * (budget - starts) // ratio))
+    steps = max(1, math.ceil((budget - starts) / ratio))
     print(
         f"\n== {case}: one evaluation {t_fwd:.3g} s, one gradient step {t_grad:.3g} s "
         f"(= {ratio:.2f} evaluations); budget {budget} evaluations -> random search {budget} samples, "
@@ -136,16 +125,14 @@ def run_case(case, args):
         )
         t_gd = time.perf_counter() - t
         u_rs = np.arange(1, budget + 1, dtype=float)
-        # gradient steps cost their walls measured during the run (the first, which includes
-        # compilation, replaced by the median of the others)
-        in_run = lambda w: (
-            np.cumsum(np.where(np.arange(len(w)) == 0, np.median(w[1:]) if len(w) > 1 else w, w))
-            / t_fwd
-        )
         w_gd = np.asarray(gd.history.wall[starts:])
+        # for information only (load-sensitive): the in-run step walls against the evaluation
         ratio_run = float(np.median(w_gd[1:]) / t_fwd) if len(w_gd) > 1 else float("nan")
-        # random samples count one evaluation each; gradient steps their measured cost in this run
-        u_gd = np.concatenate([np.arange(1, starts + 1, dtype=float), starts + in_run(w_gd)])
+        # random samples count one evaluation each; gradient steps `ratio` each
+        n_gd = len(gd.history.cost) - starts
+        u_gd = np.concatenate(
+            [np.arange(1, starts + 1, dtype=float), starts + ratio * np.arange(1, n_gd + 1)]
+        )
         row = dict(seed=seed, ratio_in_run=ratio_run)
         for name, res, u, wall in (("random", rs, u_rs, t_rs), ("gradient", gd, u_gd, t_gd)):
             b = np.asarray(res.history.best_cost)

@@ -36,6 +36,7 @@ from .gradients import Auto as Auto
 from .gradients import Forward as Forward
 from .gradients import Reverse as Reverse
 from .gradients import checkpoints_for as checkpoints_for
+from .gradients import gradient_cost_ratio as gradient_cost_ratio
 from .gradients import value_and_grad as value_and_grad
 from .lyapunov import TRIMMABLE_ENVELOPE as TRIMMABLE_ENVELOPE
 from .lyapunov import ConditionGrid as ConditionGrid

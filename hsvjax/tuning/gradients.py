@@ -26,6 +26,7 @@ __all__ = [
     "Auto",
     "value_and_grad",
     "checkpoints_for",
+    "gradient_cost_ratio",
 ]
 
 
@@ -149,7 +150,8 @@ def value_and_grad(
 ):
     """The loss and its gradient at unconstrained ``params`` (default the space's initial ones), jitted,
     differentiated by ``gradient`` (default :class:`Auto`). Returns ``(value, grad)`` with ``grad``
-    shaped like ``params``."""
+    shaped like ``params``. (:class:`Auto` sizes reverse-mode checkpoints with one forward run per
+    call; in a loop, pass the resolved mode, e.g. ``Reverse(checkpoints_for(problem))``.)"""
     params = problem.space.params() if params is None else params
     return _with_fallback(
         problem,
@@ -254,3 +256,40 @@ def _with_fallback(problem, gradient, params, line_search, call, key=None):
 def _value_and_grad(params, k, arrays, static, mode):
     prob = eqx.combine(arrays, static)
     return mode.value_and_grad(lambda p: prob.loss(p, k), params)
+
+
+def gradient_cost_ratio(
+    problem: Problem,
+    params=None,
+    key=None,
+    gradient: AbstractGradientMode | None = None,
+    *,
+    pairs: int = 15,
+):
+    """``(seconds per evaluation, gradient cost in evaluations)`` of ``problem`` at ``params``: the
+    jitted ``value_and_grad`` (in the mode ``gradient`` resolves to, default :class:`Auto`) and the
+    jitted loss, timed in alternation ``pairs`` times after compilation; the ratio is the median of
+    the per-pair ratios. Load from other jobs slows both members of a pair alike, so the ratio stays
+    steady on a shared machine where single wall times do not: the budget of a comparison between
+    gradient and black-box optimisers charges a gradient evaluation this many evaluations."""
+    import statistics
+    import time
+
+    if pairs < 1:
+        raise ValueError(f"gradient_cost_ratio: pairs must be >= 1, got {pairs}.")
+    params = problem.space.params() if params is None else params
+    run = lambda a, s, m: jax.block_until_ready(_value_and_grad(params, key, a, s, m))
+    _, mode, arrays, static = _with_fallback(problem, gradient, params, False, run, key)
+    loss = lambda: _loss(params, key, arrays, static)
+    vg = lambda: _value_and_grad(params, key, arrays, static, mode)
+    jax.block_until_ready(loss())
+    t_e, ratios = [], []
+    for _ in range(pairs):
+        t = time.perf_counter()
+        jax.block_until_ready(loss())
+        te = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(vg())
+        ratios.append((time.perf_counter() - t) / te)
+        t_e.append(te)
+    return statistics.median(t_e), statistics.median(ratios)
