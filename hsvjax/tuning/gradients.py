@@ -247,7 +247,8 @@ def _with_fallback(problem, gradient, params, line_search, call, key=None):
             isinstance(chooser, Auto) and isinstance(mode, Forward) and _forward_unsupported(err)
         ):
             raise
-    mode = _sized(chooser, chooser.resolve(10**9), problem, params, key)
+    # Auto resolves to reverse mode under a line search: the fallback
+    mode = _sized(chooser, chooser.resolve(_n_params(params), True), problem, params, key)
     arrays, static = eqx.partition(mode.prepare(problem), eqx.is_array)
     return call(arrays, static, mode), mode, arrays, static
 

@@ -271,7 +271,8 @@ class LinearEnvelopeCost(eqx.Module):
             K = jnp.tensordot(w, ctrl.K, axes=1)
             Ki = jnp.tensordot(w, ctrl.K_i, axes=1)
             Aa = jnp.block([[A - B @ K, -B @ Ki], [C, jnp.zeros((p, p))]])
-            Kf = jnp.concatenate([K, Ki], axis=1) / self.u_scale[:, None]
+            Kc = jnp.concatenate([K, Ki], axis=1)
+            Kf = Kc / self.u_scale[:, None]
             Cz = jnp.concatenate([C, jnp.zeros((p, p))], axis=1) / self.error_scale[:, None]
             M = Cz.T @ Cz + self.effort * Kf.T @ Kf
             # unit steps in each tracked output: xi0 = Aa^-1 [B K E; -I] r, r = error_scale e_j
@@ -283,7 +284,6 @@ class LinearEnvelopeCost(eqx.Module):
             pen = self.penalty * jax.nn.softplus((a - self.abscissa) / 0.01)
             ok = (a < 0.0) & jnp.isfinite(J) & (J > 0)
             if self.limits is not None:
-                Kc = jnp.concatenate([K, Ki], axis=1)
                 ex = self.limits.excess(Aa, Kc, n, u_trim, lo, hi, self.u_scale, BKE, K @ E)
                 J = J + jnp.where(ok, ex, 0.0)
             return jnp.where(ok, J, 1e3) + pen
