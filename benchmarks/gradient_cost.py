@@ -88,6 +88,7 @@ def main(argv=None):
     p.add_argument("--ensemble", type=int, default=3)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--modes", default="forward,reverse,reverse-sized")
+    p.add_argument("--pairs", type=int, default=9, help="alternating timing pairs per mode")
     p.add_argument(
         "--optimize-steps", type=int, default=8, help="also time tu.optimize's steps (0: skip)"
     )
@@ -134,6 +135,13 @@ def main(argv=None):
         c, t, cpu = timed(lambda: tu.value_and_grad(problem, params, gradient=mode), args.repeat)
         val, g = tu.value_and_grad(problem, params, gradient=mode)
         ratio = t / t_fwd
+        # the same ratio by alternating timings (robust to other jobs' load): the figure to quote
+        _, alt = tu.gradient_cost_ratio(problem, params, gradient=mode, pairs=args.pairs)
+        print(
+            f"{name:14s} gradient / evaluation, median of {args.pairs} alternating pairs: {alt:.2f}x "
+            f"[≤ {target:g}x: {_common.mark(alt <= target)}]",
+            flush=True,
+        )
         print(
             f"{name:14s} value_and_grad: compile {c:.1f} s, run {t:.3f} s = {ratio:.2f}x forward "
             f"(CPU {cpu:.3f} s = {cpu / max(cpu_fwd, 1e-9):.2f}x) "

@@ -122,6 +122,16 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--path", default="runs/bench_sweep_scale")
     p.add_argument("--dask-workers", type=int, default=0)
+    p.add_argument(
+        "--threads", type=int, default=None, help="hj.sweep's threads (default: one per core)"
+    )
+    p.add_argument(
+        "--baseline-n",
+        type=int,
+        default=0,
+        help="first sweep this many samples with threads=1 (chunks one after another) and print "
+        "the timed sweep's speed-up over it (0: skip)",
+    )
     args = p.parse_args(argv)
 
     veh = hj.presets.three_mode()
@@ -158,14 +168,41 @@ def main(argv=None):
         f"{c_warm:.1f} s CPU; peak RSS self/children {maxrss_gb()[0]:.2f} / {maxrss_gb()[1]:.2f} GB"
     )
 
+    sps_one = None
+    if args.baseline_n:
+        base = pathlib.Path(tempfile.mkdtemp())
+        t0, c0 = time.perf_counter(), time.process_time()
+        hj.sweep(veh, ctrl, sc, model, n=args.baseline_n, key=key, path=base / "b", threads=1, **kw)
+        wall1, cpu1 = time.perf_counter() - t0, time.process_time() - c0
+        shutil.rmtree(base, ignore_errors=True)
+        sps_one = args.baseline_n / wall1
+        print(
+            f"baseline, threads=1 (one chunk at a time), n = {args.baseline_n}: {wall1:.1f} s wall, "
+            f"{cpu1:.1f} s CPU (cores busy {cpu1 / wall1:.2f}) -> {sps_one:.1f} samples/s"
+        )
+
     path = pathlib.Path(args.path)
     shutil.rmtree(path, ignore_errors=True)
     t0, c0 = time.perf_counter(), time.process_time()
     out = hj.sweep(
-        veh, ctrl, sc, model, n=args.n, key=key, path=path, client=client, **dict(kw, progress=True)
+        veh,
+        ctrl,
+        sc,
+        model,
+        n=args.n,
+        key=key,
+        path=path,
+        client=client,
+        threads=args.threads,
+        **dict(kw, progress=True),
     )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     sps = args.n / wall
+    if sps_one is not None:
+        print(
+            f"threads={args.threads or 'default'}: {sps:.1f} samples/s, {sps / sps_one:.2f}x the "
+            f"one-chunk-at-a-time baseline (cores busy {cpu / wall:.2f})"
+        )
     mem_self, mem_kids = maxrss_gb()
     print(
         f"sweep of {args.n}: {wall:.1f} s wall, {cpu:.1f} s CPU (this process) -> {sps:.1f} samples/s; "

@@ -29,6 +29,7 @@ from __future__ import annotations
 import diffrax
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
@@ -168,16 +169,19 @@ def _simulate(
     scale = (state_scale(x0), ctrl.state_scale(xc0))
     rhs = closed_loop_rhs(veh, ctrl, scenario, saturation)
 
+    # The solver integrates one flat vector (the scaled state, raveled): its stage sums and error
+    # norm are then a few array operations per step instead of a few per state leaf.
+    z0, unravel = jax.flatten_util.ravel_pytree(_scale_tree(y0, scale, lambda a, s: a / s))
+
     def term_fn(t, z, args):
-        y = _scale_tree(z, scale, lambda a, s: a * s)
+        y = _scale_tree(unravel(z), scale, lambda a, s: a * s)
         dy = rhs(t, y)
-        return _scale_tree(dy, scale, lambda a, s: a / s)
+        return jax.flatten_util.ravel_pytree(_scale_tree(dy, scale, lambda a, s: a / s))[0]
 
     def cond_fn(t, z, args, **kwargs):
-        x = _scale_tree(z, scale, lambda a, s: a * s)[0]
+        x = _scale_tree(unravel(z), scale, lambda a, s: a * s)[0]
         return _departed(veh, scenario, x)
 
-    z0 = _scale_tree(y0, scale, lambda a, s: a / s)
     ts = jnp.linspace(0.0, scenario.duration, scenario.n_save)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(term_fn),
@@ -197,7 +201,7 @@ def _simulate(
         throw=False,
         adjoint=adjoint,
     )
-    ys = _scale_tree(sol.ys, scale, lambda a, s: a * s)
+    ys = _scale_tree(jax.vmap(unravel)(sol.ys), scale, lambda a, s: a * s)
     # diffrax puts the final (t1 or event-time) save right after the last grid save it made.
     t_end = jnp.max(jnp.where(jnp.isfinite(sol.ts), sol.ts, -jnp.inf))
     valid = ts <= t_end + 1e-9
@@ -306,8 +310,13 @@ def simulate(
             "simulate(veh, ctrl, scenario): ctrl must be an hsvjax.controllers.Controller."
         )
     _check_gains(ctrl)
-    solver = diffrax.Tsit5() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if solver is None:
+        # Tsit5's stages run in a loop that reverse mode must checkpoint; forward mode (and a run
+        # that is not differentiated in reverse) can take a plain loop, which compiles faster and
+        # carries the tangents more cheaply (benchmarks/gradient_cost.py).
+        forward = isinstance(adjoint, diffrax.ForwardMode)
+        solver = diffrax.Tsit5(scan_kind="lax") if forward else diffrax.Tsit5()
     max_step = scenario.max_step if max_step is None else max_step
     # Numbers as arrays so that changing them does not recompile.
     rtol, atol, max_step = (jnp.asarray(v, dtype=float) for v in (rtol, atol, max_step))

@@ -26,17 +26,20 @@ Every file is plain ``numpy.savez`` / JSON: ``np.load(path / "chunk_00000.npz")`
 hsvjax. Units of the saved variables: angles in degrees, V in ft/s, h in ft, Q in deg/s, Mach and Φ
 dimensionless (also listed in the manifest's ``units``).
 
-Where chunks run: in this process, one after another, by default (each chunk is one vmapped,
-compiled call; XLA's CPU backend runs it on the host's threads); on a ``dask.distributed`` cluster
+Where chunks run: in this process by default, one chunk per CPU core at a time (``threads``; each
+chunk is one vmapped, compiled call, run from its own Python thread: on 2 cores this is 1.4–1.7×
+faster than one chunk at a time, benchmarks/sweep_scale.py); on a ``dask.distributed`` cluster
 when ``client=`` is given — every remaining chunk becomes one task that recomputes its samples from
 ``(key, chunk)`` and returns arrays, and this process writes the files as tasks finish. Worker
-processes switch JAX to float64 inside the task. For all the cores of one machine, use a
-``LocalCluster(n_workers=<cores>, threads_per_worker=1)``.
+processes switch JAX to float64 inside the task. The threads already keep the cores of one machine
+busy; Dask is the route to several machines.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
+import os
 import pathlib
 import pickle
 
@@ -142,6 +145,7 @@ def sweep(
     chunk_size: int = 256,
     batch_size: int | None = None,
     client=None,
+    threads: int | None = None,
     trajectories=DEFAULT_TRAJECTORIES,
     saturation: str = "hard",
     rtol: float = 1e-7,
@@ -167,6 +171,10 @@ def sweep(
             by one chunk (a few hundred kB per sample) whatever ``n`` is.
         batch_size: members vmapped together inside a chunk (default ``min(chunk_size, 256)``).
         client: a ``dask.distributed.Client``; chunks then run as tasks on its workers.
+        threads: without a client, how many chunks run at once in this process, each from its own
+            thread (the compiled chunk program releases the GIL, so each keeps a core busy). Default
+            None: one per CPU core available to the process. 1 runs them one after another. The
+            numbers do not depend on it; memory grows by one chunk per thread.
         trajectories: variables saved on the time grid (of ``VARIABLES``); final values of all
             variables are always saved.
         saturation, rtol, atol, max_steps: passed to :func:`hsvjax.simulate`.
@@ -177,6 +185,10 @@ def sweep(
     Returns a :class:`SweepResult` of everything in the folder. Failed runs are kept, flagged
     (``result`` != 0, finals NaN) and counted; statistics (:mod:`hsvjax.stats`) exclude them.
     """
+    if threads is not None and (
+        isinstance(threads, bool) or int(threads) != threads or threads < 1
+    ):
+        raise ValueError(f"sweep: threads must be a positive integer or None, got {threads!r}.")
     if n < 1 or chunk_size < 1:
         raise ValueError(
             f"sweep: n and chunk_size must be >= 1 (got n={n}, chunk_size={chunk_size})."
@@ -213,11 +225,39 @@ def sweep(
             max_chunks,
             progress,
             overwrite,
+            _cores() if threads is None else int(threads),
         )
     return SweepResult(path)
 
 
-def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, overwrite):
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_local(compute, todo, threads, done):
+    """``compute(c)`` for every chunk ``c`` of ``todo``, ``threads`` at a time, calling
+    ``done(c, out)`` in this thread as each finishes. The first chunk runs alone, so that the
+    chunk program is compiled once, not once per thread."""
+    if threads <= 1 or len(todo) <= 1:
+        for c in todo:
+            done(c, compute(c))
+        return
+    done(todo[0], compute(todo[0]))
+    ex = concurrent.futures.ThreadPoolExecutor(min(threads, len(todo) - 1))
+    try:
+        futures = {ex.submit(compute, c): c for c in todo[1:]}
+        for fut in concurrent.futures.as_completed(futures):
+            done(futures[fut], fut.result())
+    finally:
+        # an error (or an interrupt) stops the chunks not yet started; running ones finish
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, overwrite, threads):
     """The body of :func:`sweep`, run while holding the folder's lock."""
     veh, ctrl, scenario, model, key_data, n, chunk_size = args
     mpath = path / "manifest.json"
@@ -273,11 +313,13 @@ def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, o
         bar = tqdm(total=n, initial=done, unit="run", desc=f"sweep {path.name}", smoothing=0.1)
     try:
         if client is None:
-            for c in todo:
-                out = _compute_chunk(*args, c, opts, traj)
+
+            def done(c, out):
                 save(c, out)
                 if bar is not None:
                     bar.update(len(out["index"]))
+
+            _run_local(lambda c: _compute_chunk(*args, c, opts, traj), todo, threads, done)
         else:
             from distributed import as_completed
 

@@ -120,6 +120,19 @@ def test_resume_after_interruption_equals_uninterrupted(setup, full, tmp_path):
     _assert_same(hj.load_sweep(path), full)
 
 
+def test_threads_give_the_same_numbers(setup, full, tmp_path):
+    """Chunks run from several threads at once (the default: one per core) or one after another
+    give bit-identical files; a bad thread count is refused."""
+    veh, ctrl, sc, model, key = setup
+    kw = dict(n=N, key=key, chunk_size=CHUNK, progress=False)
+    for threads in (1, 3):
+        out = hj.sweep(veh, ctrl, sc, model, path=tmp_path / f"t{threads}", threads=threads, **kw)
+        assert out.complete
+        _assert_same(out, full)
+    with pytest.raises(ValueError, match="threads"):
+        hj.sweep(veh, ctrl, sc, model, path=tmp_path / "bad", threads=0, **kw)
+
+
 def test_changed_settings_are_refused(setup, full):
     veh, ctrl, sc, model, key = setup
     kw = dict(path=full.path, chunk_size=CHUNK, progress=False)
