@@ -312,9 +312,9 @@ def simulate(
     _check_gains(ctrl)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if solver is None:
-        # Tsit5's stages run in a loop that reverse mode must checkpoint; forward mode (and a run
-        # that is not differentiated in reverse) can take a plain loop, which compiles faster and
-        # carries the tangents more cheaply (benchmarks/gradient_cost.py).
+        # Tsit5's stages run in a loop that reverse mode must checkpoint; under a forward-mode
+        # adjoint a plain loop does, which compiles faster and carries the tangents more cheaply
+        # (benchmarks/gradient_cost.py). Any other adjoint may be reversed: keep the checkpointed one.
         forward = isinstance(adjoint, diffrax.ForwardMode)
         solver = diffrax.Tsit5(scan_kind="lax") if forward else diffrax.Tsit5()
     max_step = scenario.max_step if max_step is None else max_step

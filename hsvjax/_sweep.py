@@ -27,8 +27,8 @@ hsvjax. Units of the saved variables: angles in degrees, V in ft/s, h in ft, Q i
 dimensionless (also listed in the manifest's ``units``).
 
 Where chunks run: in this process by default, one chunk per CPU core at a time (``threads``; each
-chunk is one vmapped, compiled call, run from its own Python thread: on 2 cores this is 1.4–1.7×
-faster than one chunk at a time, benchmarks/sweep_scale.py); on a ``dask.distributed`` cluster
+chunk is one vmapped, compiled call, run from its own Python thread: on 2 cores this is 1.86×
+the rate of one chunk at a time, benchmarks/sweep_scale.py); on a ``dask.distributed`` cluster
 when ``client=`` is given — every remaining chunk becomes one task that recomputes its samples from
 ``(key, chunk)`` and returns arrays, and this process writes the files as tasks finish. Worker
 processes switch JAX to float64 inside the task. The threads already keep the cores of one machine
