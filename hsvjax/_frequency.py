@@ -234,6 +234,17 @@ def loop_transfer(
 
 
 @eqx.filter_jit
+def _controller_output(ctrl, y_flat, xc_flat, ref0, y_like, xc_like, canard):
+    """``(u, xc_dot)`` of ``ctrl`` as flat vectors, at the flat measurement ``y_flat`` and
+    controller state ``xc_flat`` (``y_like``, ``xc_like``: pytrees of their layout). Jitted on
+    its own: the loop transfer evaluates and differentiates it about ten times, and a nested
+    jit with the same arguments is traced once (its derivatives' traces are reused too)."""
+    unravel_y, unravel_c = ravel_pytree(y_like)[1], ravel_pytree(xc_like)[1]
+    u, xc_dot = ctrl.step(0.0, unravel_y(y_flat), unravel_c(xc_flat), ref0)
+    return _inputs_vec(u, canard), ravel_pytree(xc_dot)[0]
+
+
+@eqx.filter_jit
 def _loop_transfer(veh, ctrl, scenario, at, tp, solve_state):
     veh = scenario.apply_limits(veh)
     canard = bool(scenario.canard_input)
@@ -245,7 +256,7 @@ def _loop_transfer(veh, ctrl, scenario, at, tp, solve_state):
     n_x = x0_flat.shape[0]
     ref0 = Reference(V=tp.x.V, gamma=tp.x.gamma, h=tp.x.h, mach=atmosphere.mach(tp.x.h, tp.x.V))
     xc_init = ctrl.init(tp, ref0)
-    xc_flat0, unravel_c = ravel_pytree(xc_init)
+    xc_flat0, _ = ravel_pytree(xc_init)
     n_c = xc_flat0.shape[0]
     sc = ravel_pytree(ctrl.state_scale(xc_init))[0] if n_c else jnp.ones(0)
     u_trim_in = Inputs(
@@ -259,11 +270,10 @@ def _loop_transfer(veh, ctrl, scenario, at, tp, solve_state):
     su = jnp.array([0.1, 0.01, 0.01][: u_trim.shape[0]])
 
     y0_state = measure(ctrl, x0)
-    y0_flat, unravel_y = ravel_pytree(y0_state)
+    y0_flat, _ = ravel_pytree(y0_state)
 
     def ctrl_out(y_flat, xc_flat):
-        u, xc_dot = ctrl.step(0.0, unravel_y(y_flat), unravel_c(xc_flat), ref0)
-        return _inputs_vec(u, canard), ravel_pytree(xc_dot)[0]
+        return _controller_output(ctrl, y_flat, xc_flat, ref0, y0_state, xc_init, canard)
 
     if solve_state and n_c:
 

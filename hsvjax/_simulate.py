@@ -143,6 +143,22 @@ def _departed(veh, scenario, x: State):
 
 
 @eqx.filter_jit
+def _scaled_vector_field(t, z, veh, ctrl, scenario, saturation, scale, y0):
+    """The closed-loop vector field on the solver's flat scaled state ``z``.
+
+    Jitted on its own so that it is traced once per simulation: diffrax evaluates the vector
+    field in several places (initial step, first stage, the stage loop, each traced more than
+    once), and each evaluation retraces the controller (for feedback linearization, its
+    Taylor-mode Lie derivatives). A nested jit with the same arguments reuses the first trace,
+    and under ``jvp`` / ``grad`` its derivative's trace too; XLA inlines the call, so the
+    compiled program and the numbers are unchanged."""
+    _, unravel = jax.flatten_util.ravel_pytree(y0)
+    y = _scale_tree(unravel(z), scale, lambda a, s: a * s)
+    dy = closed_loop_rhs(veh, ctrl, scenario, saturation)(t, y)
+    return jax.flatten_util.ravel_pytree(_scale_tree(dy, scale, lambda a, s: a / s))[0]
+
+
+@eqx.filter_jit
 def _simulate(
     veh,
     ctrl,
@@ -167,16 +183,12 @@ def _simulate(
     xc0 = ctrl.init(tp, scenario.reference(0.0))
     y0 = (x0, xc0)
     scale = (state_scale(x0), ctrl.state_scale(xc0))
-    rhs = closed_loop_rhs(veh, ctrl, scenario, saturation)
-
     # The solver integrates one flat vector (the scaled state, raveled): its stage sums and error
     # norm are then a few array operations per step instead of a few per state leaf.
     z0, unravel = jax.flatten_util.ravel_pytree(_scale_tree(y0, scale, lambda a, s: a / s))
 
     def term_fn(t, z, args):
-        y = _scale_tree(unravel(z), scale, lambda a, s: a * s)
-        dy = rhs(t, y)
-        return jax.flatten_util.ravel_pytree(_scale_tree(dy, scale, lambda a, s: a / s))[0]
+        return _scaled_vector_field(t, z, veh, ctrl, scenario, saturation, scale, y0)
 
     def cond_fn(t, z, args, **kwargs):
         x = _scale_tree(unravel(z), scale, lambda a, s: a * s)[0]
