@@ -2,12 +2,14 @@
 
     python benchmarks/gradient_cost.py                  # default problem: new hierarchical law, γ step, 3 vehicles
     python benchmarks/gradient_cost.py --ensemble 1 --repeat 2
+    python benchmarks/gradient_cost.py --c1 --modes forward,reverse-sized --optimize-steps 0
 
 For each gradient mode (:class:`hsvjax.tuning.Forward`, :class:`~hsvjax.tuning.Reverse` with
 diffrax's default checkpoints and with checkpoints sized to the step count) it prints the compile
 time (first call minus a warm call) and the warm time of ``value_and_grad`` as a ratio to the warm
 forward evaluation of the same objective, all in one process. Targets: value_and_grad ≤
-2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s.
+2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s (``--c1``: Parker et al.'s feedback-linearizing controller on the
+climb, ≤ 60 s). Compile times are measured without a persistent compilation cache.
 """
 
 from __future__ import annotations
@@ -64,6 +66,30 @@ def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: in
     return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
 
 
+def c1_problem(n_ensemble: int, duration: float = 100.0, rel: float = 0.05, seed: int = 0):
+    """The climb case of tuning/compare_random_search.py: Parker et al.'s feedback-linearizing
+    controller tuned through its 10 LQR weights (:func:`hsvjax.tuning.feedback_linearization_space`)
+    on the first ``duration`` s of the Parker climb, mean simulation cost over ``n_ensemble``
+    perturbed parker2007 vehicles. Its Lie derivatives (Taylor-mode AD) make it the slowest
+    program to trace and compile (target: its gradient compiles in ≤ 60 s)."""
+    from hsvjax.controllers import FeedbackLinearization
+
+    veh = hj.presets.parker2007()
+    scenario = hj.scenarios.get("parker_climb").with_duration(duration, n_save=int(duration) + 1)
+    ctrl = FeedbackLinearization.parker2007(veh)
+    space = tu.feedback_linearization_space(veh)
+    cost = tu.SimulationCost(scenario)
+    if n_ensemble <= 1:
+        obj = tu.Nominal(cost, veh)
+    else:
+        model = hj.uncertainty.scale_model(rel=rel)
+        obj = tu.Ensemble(
+            cost,
+            model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(seed), 1), n_ensemble),
+        )
+    return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
+
+
 @eqx.filter_jit
 def _loss(params, arrays, static):
     return eqx.combine(arrays, static).loss(params, None)
@@ -97,9 +123,16 @@ def main(argv=None):
         action="store_true",
         help="K1..K4 scheduled over 8 (Mach, qbar) points (32 parameters) instead of 4 gains",
     )
+    p.add_argument(
+        "--c1",
+        action="store_true",
+        help="Parker et al.'s feedback linearization through its 10 LQR weights on the climb",
+    )
     args = p.parse_args(argv)
     hj.enable_x64()
-    if args.scheduled:
+    if args.c1:
+        problem, veh, scenario, ctrl = c1_problem(args.ensemble)
+    elif args.scheduled:
         problem, veh, scenario, ctrl = scheduled_problem(
             args.ensemble, (9.5, 10.0, 10.5, 11.0), (1200.0, 1800.0)
         )
@@ -108,6 +141,7 @@ def main(argv=None):
     params = problem.space.params()
     n_par = sum(int(v.size) for v in params.values())
     target = 4.0 if n_par >= 30 else 2.5
+    compile_target = 60.0 if args.c1 else 20.0
     print(
         f"problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
         f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}",
@@ -145,7 +179,8 @@ def main(argv=None):
         print(
             f"{name:14s} value_and_grad: compile {c:.1f} s, run {t:.3f} s = {ratio:.2f}x forward "
             f"(CPU {cpu:.3f} s = {cpu / max(cpu_fwd, 1e-9):.2f}x) "
-            f"[≤ {target:g}x: {_common.mark(ratio <= target)}; compile ≤ 20 s: {_common.mark(c <= 20)}]  "
+            f"[≤ {target:g}x: {_common.mark(ratio <= target)}; compile ≤ {compile_target:g} s: "
+            f"{_common.mark(c <= compile_target)}]  "
             f"value {float(val):.6g}, grad norm {float(jnp.sqrt(sum(jnp.sum(v**2) for v in g.values()))):.6g}",
             flush=True,
         )

@@ -47,10 +47,37 @@ def three_trim(three, nominal_condition):
     return hj.trim(three, nominal_condition)
 
 
+#: Notebooks by their time in the suite, slowest first (CI, 2 cores); others run after these.
+SLOW_NOTEBOOKS = (
+    "frequency_domain",
+    "gain_scheduling",
+    "parker_climb",
+    "thermoelastic_rise",
+    "fpa_step",
+    "adaptive_backstepping",
+    "output_feedback",
+    "uncertainty",
+    "zero_maps",
+)
+
+
+def _notebook_rank(item):
+    for i, name in enumerate(SLOW_NOTEBOOKS):
+        if f"[{name}.ipynb]" in item.nodeid:
+            return i
+    return len(SLOW_NOTEBOOKS)
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist's ``--dist loadgroup``: keep each test file on one worker (its module
     fixtures compile once) but give every notebook its own group, so the notebooks, the slowest
-    tests, spread over the workers."""
+    tests, spread over the workers. The notebooks go first, slowest first, and pyproject's
+    ``--no-loadscope-reorder`` keeps that order (xdist would otherwise put the groups with the
+    most tests first, and the one-test notebook groups last, leaving one worker idle at the end
+    while the other runs the last notebooks)."""
+    notebooks = [i for i in items if i.nodeid.split("::")[0].endswith("test_notebooks.py")]
+    rest = [i for i in items if i not in notebooks]
+    items[:] = sorted(notebooks, key=_notebook_rank) + rest
     for item in items:
         path = item.nodeid.split("::")[0]
         group = item.nodeid if path.endswith("test_notebooks.py") else path
