@@ -31,13 +31,9 @@ from hsvjax import tuning as tu  # noqa: E402
 from hsvjax.controllers import Hierarchical, ScheduledHierarchical  # noqa: E402
 
 
-def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
-    """The default problem of tuning/optimize_gains.py: the new hierarchical law's K1..K4 on the
-    γ step, mean simulation cost over ``n_ensemble`` perturbed three-mode vehicles (smooth saturation)."""
-    veh = hj.presets.get("three_mode")
-    scenario = hj.scenarios.get("fpa_step")
-    ctrl = Hierarchical.new(veh)
-    space = tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE)
+def _problem(veh, scenario, ctrl, space, n_ensemble, rel, seed):
+    """(problem, veh, scenario, ctrl): the mean simulation cost over ``n_ensemble`` vehicles
+    perturbed by ``rel`` (the nominal vehicle alone for ``n_ensemble <= 1``)."""
     cost = tu.SimulationCost(scenario)
     if n_ensemble <= 1:
         obj = tu.Nominal(cost, veh)
@@ -48,6 +44,16 @@ def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
             model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(seed), 1), n_ensemble),
         )
     return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
+
+
+def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
+    """The default problem of tuning/optimize_gains.py: the new hierarchical law's K1..K4 on the
+    γ step, mean simulation cost over ``n_ensemble`` perturbed three-mode vehicles (smooth saturation)."""
+    veh = hj.presets.get("three_mode")
+    scenario = hj.scenarios.get("fpa_step")
+    ctrl = Hierarchical.new(veh)
+    space = tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE)
+    return _problem(veh, scenario, ctrl, space, n_ensemble, rel, seed)
 
 
 def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: int = 0):
@@ -78,16 +84,7 @@ def c1_problem(n_ensemble: int, duration: float = 100.0, rel: float = 0.05, seed
     scenario = hj.scenarios.get("parker_climb").with_duration(duration, n_save=int(duration) + 1)
     ctrl = FeedbackLinearization.parker2007(veh)
     space = tu.feedback_linearization_space(veh)
-    cost = tu.SimulationCost(scenario)
-    if n_ensemble <= 1:
-        obj = tu.Nominal(cost, veh)
-    else:
-        model = hj.uncertainty.scale_model(rel=rel)
-        obj = tu.Ensemble(
-            cost,
-            model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(seed), 1), n_ensemble),
-        )
-    return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
+    return _problem(veh, scenario, ctrl, space, n_ensemble, rel, seed)
 
 
 @eqx.filter_jit
