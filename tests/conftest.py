@@ -75,10 +75,9 @@ def pytest_collection_modifyitems(config, items):
     ``--no-loadscope-reorder`` keeps that order (xdist would otherwise put the groups with the
     most tests first, and the one-test notebook groups last, leaving one worker idle at the end
     while the other runs the last notebooks)."""
-    notebooks = [i for i in items if i.nodeid.split("::")[0].endswith("test_notebooks.py")]
-    rest = [i for i in items if i not in notebooks]
-    items[:] = sorted(notebooks, key=_notebook_rank) + rest
+    is_notebook = lambda item: item.nodeid.split("::")[0].endswith("test_notebooks.py")
+    # a stable sort: the other tests keep their order
+    items.sort(key=lambda item: (not is_notebook(item), _notebook_rank(item)))
     for item in items:
-        path = item.nodeid.split("::")[0]
-        group = item.nodeid if path.endswith("test_notebooks.py") else path
+        group = item.nodeid if is_notebook(item) else item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
