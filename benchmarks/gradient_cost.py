@@ -2,13 +2,13 @@
 
     python benchmarks/gradient_cost.py                  # default problem: new hierarchical law, γ step, 3 vehicles
     python benchmarks/gradient_cost.py --ensemble 1 --repeat 2
-    python benchmarks/gradient_cost.py --c1 --modes forward,reverse-sized --optimize-steps 0
+    python benchmarks/gradient_cost.py --feedback-linearization --modes forward,reverse-sized --optimize-steps 0
 
 For each gradient mode (:class:`hsvjax.tuning.Forward`, :class:`~hsvjax.tuning.Reverse` with
 diffrax's default checkpoints and with checkpoints sized to the step count) it prints the compile
 time (first call minus a warm call) and the warm time of ``value_and_grad`` as a ratio to the warm
 forward evaluation of the same objective, all in one process. Targets: value_and_grad ≤
-2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s (``--c1``: Parker et al.'s feedback-linearizing controller on the
+2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s (``--feedback-linearization``: Parker et al.'s feedback-linearizing controller on the
 climb, ≤ 60 s). Compile times are measured without a persistent compilation cache.
 """
 
@@ -72,7 +72,7 @@ def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: in
     return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
 
 
-def c1_problem(n_ensemble: int, duration: float = 100.0, rel: float = 0.05, seed: int = 0):
+def climb_problem(n_ensemble: int, duration: float = 100.0, rel: float = 0.05, seed: int = 0):
     """The climb case of tuning/compare_random_search.py: Parker et al.'s feedback-linearizing
     controller tuned through its 10 LQR weights (:func:`hsvjax.tuning.feedback_linearization_space`)
     on the first ``duration`` s of the Parker climb, mean simulation cost over ``n_ensemble``
@@ -121,14 +121,14 @@ def main(argv=None):
         help="K1..K4 scheduled over 8 (Mach, qbar) points (32 parameters) instead of 4 gains",
     )
     p.add_argument(
-        "--c1",
+        "--feedback-linearization",
         action="store_true",
         help="Parker et al.'s feedback linearization through its 10 LQR weights on the climb",
     )
     args = p.parse_args(argv)
     hj.enable_x64()
-    if args.c1:
-        problem, veh, scenario, ctrl = c1_problem(args.ensemble)
+    if args.feedback_linearization:
+        problem, veh, scenario, ctrl = climb_problem(args.ensemble)
     elif args.scheduled:
         problem, veh, scenario, ctrl = scheduled_problem(
             args.ensemble, (9.5, 10.0, 10.5, 11.0), (1200.0, 1800.0)
@@ -138,7 +138,7 @@ def main(argv=None):
     params = problem.space.params()
     n_par = sum(int(v.size) for v in params.values())
     target = 4.0 if n_par >= 30 else 2.5
-    compile_target = 60.0 if args.c1 else 20.0
+    compile_target = 60.0 if args.feedback_linearization else 20.0
     print(
         f"problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
         f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}",
