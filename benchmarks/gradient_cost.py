@@ -8,8 +8,9 @@ For each gradient mode (:class:`hsvjax.tuning.Forward`, :class:`~hsvjax.tuning.R
 diffrax's default checkpoints and with checkpoints sized to the step count) it prints the compile
 time (first call minus a warm call) and the warm time of ``value_and_grad`` as a ratio to the warm
 forward evaluation of the same objective, all in one process. Targets: value_and_grad ≤
-2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s (``--feedback-linearization``: Parker et al.'s feedback-linearizing controller on the
-climb, ≤ 60 s). Compile times are measured without a persistent compilation cache.
+2.5× the forward evaluation on the 4-gain problem; the gradient compiles in ≤ 20 s
+(``--feedback-linearization``: Parker et al.'s feedback-linearizing controller on the climb,
+≤ 60 s). Compile times are measured without a persistent compilation cache.
 """
 
 from __future__ import annotations
