@@ -32,6 +32,7 @@ from ._vehicle_io import load_vehicle as load_vehicle
 from ._vehicle_io import save_vehicle as save_vehicle
 from ._vehicle_io import vehicle_from_dict as vehicle_from_dict
 from ._vehicle_io import vehicle_to_dict as vehicle_to_dict
+from ._xla_flags import prefer_compile_speed as prefer_compile_speed
 
 try:
     __version__ = importlib.metadata.version("hsvjax")

@@ -14,6 +14,12 @@ import pytest  # noqa: E402
 
 import hsvjax as hj  # noqa: E402
 
+# The suite is compile-bound: XLA's classic CPU kernel emitters compile these programs about a
+# third faster (hj.prefer_compile_speed explains the trade-off: vmapped ensembles run slower with
+# them, so the library's default and the benchmarks keep XLA's). Before the first computation;
+# the notebook kernels started by tests/test_notebooks.py inherit it through XLA_FLAGS.
+hj.prefer_compile_speed()
+
 NOMINAL = dict(h=85_000.0, V=7702.0808)
 
 

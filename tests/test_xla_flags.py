@@ -1,0 +1,43 @@
+"""hj.prefer_compile_speed (hsvjax/_xla_flags.py): the XLA flag is added only on the jaxlib it was
+measured on, never over the user's own choice, and too late it warns instead of pretending."""
+
+import os
+
+import jax
+import pytest
+
+import hsvjax as hj
+from hsvjax import _xla_flags as xf
+
+
+def test_flag_is_added_on_the_measured_jaxlib_only():
+    env = {}
+    assert hj.prefer_compile_speed(env, (0, 10))
+    assert env["XLA_FLAGS"] == xf.FLAG
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    assert hj.prefer_compile_speed(env, (0, 10))
+    assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2 " + xf.FLAG
+    for version in ((0, 4), (0, 9), (0, 11), (1, 0)):  # XLA aborts on a flag it does not know
+        env = {}
+        assert not hj.prefer_compile_speed(env, version)
+        assert "XLA_FLAGS" not in env
+
+
+def test_user_choice_is_kept():
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    assert not hj.prefer_compile_speed(env, (0, 10))
+    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+
+
+def test_too_late_warns_and_leaves_the_environment(monkeypatch):
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)  # the backend has started by now
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    with pytest.warns(UserWarning, match="already started"):
+        assert not hj.prefer_compile_speed(version=(0, 10))
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"
+
+
+def test_the_suite_runs_with_it():
+    # tests/conftest.py calls hj.prefer_compile_speed() before the first computation
+    if xf._jaxlib_version() in xf._TESTED:
+        assert xf.FLAG in os.environ.get("XLA_FLAGS", "")
