@@ -247,8 +247,16 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/tuning")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--xla-default-emitters",
+        action="store_true",
+        help="keep XLA's default CPU kernel emitters (faster for large --ensemble; by default the "
+        "job calls hj.prefer_compile_speed(), since a few-vehicle tuning run is compile-bound)",
+    )
     args = p.parse_args(argv)
 
+    if not args.xla_default_emitters and args.ensemble <= 32:
+        hj.prefer_compile_speed()  # before the first computation (XLA reads its flags once)
     hj.enable_x64()
     hj.enable_compilation_cache(
         os.environ.get(
