@@ -126,7 +126,14 @@ def main(argv=None):
         action="store_true",
         help="Parker et al.'s feedback linearization through its 10 LQR weights on the climb",
     )
+    p.add_argument(
+        "--prefer-compile-speed",
+        action="store_true",
+        help="call hj.prefer_compile_speed() first (XLA's classic CPU kernel emitters)",
+    )
     args = p.parse_args(argv)
+    if args.prefer_compile_speed and not hj.prefer_compile_speed():
+        print("prefer_compile_speed() did not apply (see its warning)", flush=True)
     hj.enable_x64()
     if args.feedback_linearization:
         problem, veh, scenario, ctrl = climb_problem(args.ensemble)
@@ -142,7 +149,8 @@ def main(argv=None):
     compile_target = 60.0 if args.feedback_linearization else 20.0
     print(
         f"problem: {scenario.name} ({scenario.duration:g} s), {args.ensemble} vehicle(s), free gains "
-        f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}",
+        f"{', '.join(problem.space.free)} ({n_par} parameters); {_common.load()}; XLA_FLAGS="
+        f"{os.environ.get('XLA_FLAGS', '')!r}",
         flush=True,
     )
     steps = int(

@@ -102,6 +102,8 @@ def test_forward_equals_reverse_and_finite_differences(gradients):
 def test_mode_selection_and_bad_input():
     assert isinstance(tu.Auto().resolve(4), tu.Forward)
     assert isinstance(tu.Auto().resolve(40), tu.Reverse)
+    # the 10 LQR weights of the feedback-linearizing climb problem: forward is the cheaper mode
+    assert isinstance(tu.Auto().resolve(10), tu.Forward)
     assert isinstance(tu.Auto(max_forward=3).resolve(4), tu.Reverse)
     assert isinstance(tu.Auto().resolve(4, line_search=True), tu.Reverse)
     with pytest.raises(ValueError, match="line-search"):

@@ -233,7 +233,7 @@ def main(argv=None):
         "--gradient",
         default="auto",
         choices=("auto", "forward", "reverse"),
-        help="auto (forward mode for up to 6 free parameters, else reverse) | forward | reverse",
+        help="auto (forward mode for up to 16 free parameters, else reverse) | forward | reverse",
     )
     p.add_argument(
         "--method",

@@ -170,7 +170,7 @@ def optimize(
             default the bounds) together with the initial gains and start from the best of them.
             They count in ``n_evals`` and in the history.
         gradient: how the objective is differentiated (:class:`Forward`, :class:`Reverse`); default
-            :class:`Auto` (forward for at most 6 free parameters, reverse beyond and under a line
+            :class:`Auto` (forward for at most 16 free parameters, reverse beyond and under a line
             search).
 
     Non-finite gradient entries are set to zero (so one bad ensemble member cannot poison an
