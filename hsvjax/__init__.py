@@ -4,7 +4,12 @@ Call ``hsvjax.enable_x64()`` (or set ``jax_enable_x64``) at program start: the l
 float64 and refuses to build a vehicle without it.
 """
 
+# ruff: noqa: E402  (the XLA defaults go first, before any module that may start JAX)
 import importlib.metadata
+
+from . import _xla_flags
+
+_xla_flags.apply_defaults()  # before anything here starts JAX's backend (see its docstring)
 
 from . import atmosphere as atmosphere
 from . import presets as presets

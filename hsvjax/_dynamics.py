@@ -243,8 +243,12 @@ def dynamics(t, x: State, u: Inputs, veh: Vehicle, *, saturation: str = "hard") 
     #   Iyy Q' = M + psi . eta'',  (I + psi psi^T / Iyy) eta'' = F - psi M / Iyy
     F = -2.0 * veh.zeta * veh.omega * x.eta_dot - veh.omega**2 * x.eta + f.N
     psi = veh.psi
-    mass = jnp.eye(psi.shape[-1]) + psi[:, None] * psi[None, :] / veh.Iyy
-    eta_ddot = jnp.linalg.solve(mass, F - psi * f.M / veh.Iyy)
+    # The modal mass I + psi psi^T / Iyy is a rank-one update of the identity, so its solve has
+    # the closed form of Sherman and Morrison: (I + psi psi^T / Iyy)^-1 b = b - psi (psi . b) /
+    # (Iyy + psi . psi). Exact, and no LAPACK call in the vector field (a 3 x 3 LU solve per
+    # evaluation cost more than the rest of the plant, and twice as much under jvp).
+    b = F - psi * f.M / veh.Iyy
+    eta_ddot = b - psi * (jnp.dot(psi, b) / (veh.Iyy + jnp.dot(psi, psi)))
     Q_dot = (f.M + jnp.dot(psi, eta_ddot)) / veh.Iyy
     out = dict(
         h=h_dot, V=V_dot, alpha=alpha_dot, theta=x.Q, Q=Q_dot, eta=x.eta_dot, eta_dot=eta_ddot

@@ -1,4 +1,6 @@
-"""An opt-in XLA setting for compile-bound work: :func:`prefer_compile_speed`."""
+"""XLA settings for hsvjax's programs: an opt-in one for compile-bound work
+(:func:`prefer_compile_speed`) and a default one that hsvjax applies when it is imported
+(:func:`apply_defaults`: XLA's CPU scheduler without its concurrency optimisation)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,13 @@ import os
 import warnings
 
 FLAG = "--xla_cpu_use_fusion_emitters=false"
-_TESTED = ((0, 10),)  # jaxlib (major, minor) versions the flag was measured on
+# XLA's CPU scheduler, by default, orders a program for concurrency, and its runtime then runs
+# independent kernels on the thread pool. For the solver loops here (hundreds of tiny kernels per
+# step) the hand-offs between threads cost far more than they save.
+SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+_TESTED = ((0, 10),)  # jaxlib (major, minor) versions the flags were measured on
+# the flags apply_defaults() added in this process (empty: none, e.g. the backend had started)
+APPLIED: list[str] = []
 
 
 def _jaxlib_version() -> tuple[int, ...] | None:
@@ -53,18 +61,53 @@ def prefer_compile_speed(environ=None, version=None) -> bool:
     ``environ`` (default ``os.environ``) and ``version`` (jaxlib ``(major, minor)``, default the
     installed one) are for tests.
     """
-    environ = os.environ if environ is None else environ
-    version = _jaxlib_version() if version is None else tuple(version)
-    if "xla_cpu_use_fusion_emitters" in environ.get("XLA_FLAGS", ""):
-        return False  # the user chose
-    if version not in _TESTED:
-        return False
-    if environ is os.environ and _backend_started():
+    added = _add_flag(FLAG, environ, version)
+    if added is None:
         warnings.warn(
             "prefer_compile_speed: JAX's backend has already started, so XLA_FLAGS is not read "
             "again; call it at program start, before the first computation.",
             stacklevel=2,
         )
         return False
-    environ["XLA_FLAGS"] = (environ.get("XLA_FLAGS", "") + " " + FLAG).strip()
+    return added
+
+
+def _add_flag(flag, environ=None, version=None) -> bool | None:
+    """Append ``flag`` to ``XLA_FLAGS``: True if added, False if the user set that option already
+    or the jaxlib is not one it was measured on, None if JAX's backend has already started."""
+    environ = os.environ if environ is None else environ
+    version = _jaxlib_version() if version is None else tuple(version)
+    option = flag.lstrip("-").split("=")[0]
+    if option in environ.get("XLA_FLAGS", ""):
+        return False  # the user chose
+    if version not in _TESTED:
+        return False
+    if environ is os.environ and _backend_started():
+        return None
+    environ["XLA_FLAGS"] = (environ.get("XLA_FLAGS", "") + " " + flag).strip()
     return True
+
+
+def apply_defaults(environ=None, version=None) -> list[str]:
+    """What ``import hsvjax`` does to ``XLA_FLAGS``: it adds :data:`SCHEDULER_FLAG`
+    (``--xla_cpu_enable_concurrency_optimized_scheduler=false``) when that is still possible.
+
+    Why: with XLA's default scheduler a simulation of the γ step (661 solver steps, one vehicle)
+    ran in 55–58 ms; without its concurrency optimisation in 29 ms, and the 3-vehicle tuning
+    objective of ``tuning/optimize_gains.py`` in 0.045 s instead of 0.116 s (2 cores, jaxlib
+    0.10.2, results identical). Vmapped ensembles of 64 and 256 vehicles ran as fast either way.
+
+    It is skipped, silently, when JAX's backend has already started (import hsvjax before your
+    first JAX computation to get it), when ``XLA_FLAGS`` already sets the option (set
+    ``--xla_cpu_enable_concurrency_optimized_scheduler=true`` to keep XLA's default), when the
+    environment variable ``HSVJAX_XLA_DEFAULTS`` is ``0``, and on jaxlib versions other than 0.10
+    (XLA aborts on a flag it does not know). Returns the flags added (also kept in
+    :data:`APPLIED`); subprocesses started later (notebook kernels, Dask workers) inherit them.
+    """
+    environ = os.environ if environ is None else environ
+    if environ.get("HSVJAX_XLA_DEFAULTS", "1") == "0":
+        return []
+    added = [SCHEDULER_FLAG] if _add_flag(SCHEDULER_FLAG, environ, version) else []
+    if environ is os.environ:
+        APPLIED.extend(added)
+    return added

@@ -44,12 +44,26 @@ def geopotential_altitude(h):
     return EARTH_RADIUS_M * z / (EARTH_RADIUS_M + z)
 
 
+_LAYER_DH = np.diff(_LAYER_H)
+
+
 def temperature(h):
     """1976 U.S. Standard Atmosphere temperature (K) at geometric altitude ``h`` (ft)."""
     hp = geopotential_altitude(h)
-    # Piecewise linear in geopotential altitude; first layer extrapolates below 0.
-    below = _LAYER_T[0] + _LAPSE[0] * hp
-    return jnp.where(hp < 0.0, below, jnp.interp(hp, _LAYER_H, _LAYER_T))
+    # Piecewise linear in geopotential altitude, as a sum over the layers of each lapse rate times
+    # the height climbed within that layer: the first layer extrapolates below 0, the last value
+    # holds above the top. The same function as interpolating the layer table, without a table
+    # search (``jnp.interp``'s searchsorted and gathers cost more than the rest of the atmosphere,
+    # and the controllers evaluate it, and its derivative, in every vector-field evaluation).
+    hp = jnp.asarray(hp)[..., None]
+    climbed = jnp.concatenate(
+        [
+            jnp.minimum(hp, _LAYER_DH[0]),
+            jnp.clip(hp - _LAYER_H[1:-1], 0.0, _LAYER_DH[1:]),
+        ],
+        axis=-1,
+    )
+    return _LAYER_T[0] + jnp.sum(_LAPSE * climbed, axis=-1)
 
 
 def speed_of_sound(h):

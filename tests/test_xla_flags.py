@@ -41,3 +41,33 @@ def test_the_suite_runs_with_it():
     # tests/conftest.py calls hj.prefer_compile_speed() before the first computation
     if xf._jaxlib_version() in xf._TESTED:
         assert xf.FLAG in os.environ.get("XLA_FLAGS", "")
+
+
+def test_import_defaults_add_the_scheduler_flag_where_measured():
+    env = {}
+    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
+    assert xf.apply_defaults(env, (0, 10)) == []  # once only
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
+    for version in ((0, 4), (0, 11), (1, 0)):
+        env = {}
+        assert xf.apply_defaults(env, version) == [] and "XLA_FLAGS" not in env
+    env = {"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
+    assert xf.apply_defaults(env, (0, 10)) == []
+    assert env["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+    env = {"HSVJAX_XLA_DEFAULTS": "0"}
+    assert xf.apply_defaults(env, (0, 10)) == [] and "XLA_FLAGS" not in env
+    # both settings together: each keeps to its own option
+    env = {}
+    xf.apply_defaults(env, (0, 10))
+    assert hj.prefer_compile_speed(env, (0, 10))
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG + " " + xf.FLAG
+
+
+def test_the_suite_runs_with_the_import_defaults():
+    # conftest imports hsvjax before the first computation; CI's environment sets no XLA_FLAGS
+    flags = os.environ.get("XLA_FLAGS", "")
+    if xf._jaxlib_version() in xf._TESTED and os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
+        assert "xla_cpu_enable_concurrency_optimized_scheduler" in flags
+        if xf.SCHEDULER_FLAG in flags:
+            assert xf.APPLIED == [xf.SCHEDULER_FLAG]
