@@ -39,6 +39,13 @@ from hsvjax import tuning as tu
 from hsvjax.controllers import FeedbackLinearization, Hierarchical
 
 CASES = ("lyapunov-original", "s2-new", "s2-original", "s1-c1")
+# what the plot and the table call each case
+TITLES = {
+    "lyapunov-original": "original hierarchical law, the thesis' Lyapunov criterion",
+    "s2-new": "new hierarchical law, 1° γ step",
+    "s2-original": "original hierarchical law, 1° γ step",
+    "s1-c1": "Parker et al. (2007) feedback linearization, climb",
+}
 
 
 def setup(case, args, seed):
@@ -204,7 +211,7 @@ def table(results):
                 )
             lo, hi = rng("validated")
             lines.append(
-                f"| {r['case']} | {m} | {v('best_10'):.4g} | {v('best_50'):.4g} | {v('best_100'):.4g} | "
+                f"| {TITLES.get(r['case'], r['case'])} | {m} | {v('best_10'):.4g} | {v('best_50'):.4g} | {v('best_100'):.4g} | "
                 f"{v('validated'):.4g} ({lo:.4g}–{hi:.4g}) | {v('wall'):.0f} | {check1} | {check2} |"
             )
     return "\n".join(lines)
@@ -222,7 +229,7 @@ def plot(results, path):
             runs = [(run[m]["units"], run[m]["best"]) for run in r["runs"]]
             hj.plotting.budget_curve(ax, runs, r["budget"], color=c, label=m)
         ax.axhline(r["initial"], color="0.4", ls=":", label="seed's gains")
-        ax.set_title(r["case"])
+        ax.set_title(TITLES.get(r["case"], r["case"]), fontsize=10)
         ax.set_xlabel("budget used (objective-evaluation equivalents)")
         ax.set_ylabel("best cost so far")
         ax.set_yscale("log")
