@@ -84,6 +84,13 @@ def lie_derivatives(veh_com: Vehicle, xc, h):
     return Lf, c @ dx2_g
 
 
+def _solve2(A, b):
+    """``A^-1 b`` for a 2 x 2 ``A`` by Cramer's rule (no LAPACK call in the vector field; as
+    singular as ``A`` is, the result is non-finite, as LU's would be)."""
+    det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    return jnp.stack([A[1, 1] * b[0] - A[0, 1] * b[1], A[0, 0] * b[1] - A[1, 0] * b[0]]) / det
+
+
 class FeedbackLinearization(Controller):
     """Parker et al.'s controller. Build it with :meth:`parker2007`. ``K_V``, ``K_gamma`` are the
     outer-loop gains on ``(e, e', e'', int e)`` (4 entries; a zero last entry means no integral
@@ -158,7 +165,7 @@ class FeedbackLinearization(Controller):
         eg = jnp.concatenate([Lf[1, :3] - xc.ref_gamma, xc.int_gamma[None]])
         u_V = dV[2] - jnp.dot(self.K_V, eV)
         u_g = dg[2] - jnp.dot(self.K_gamma, eg)
-        cmd = jnp.linalg.solve(Adec, jnp.stack([u_V - Lf[0, 3], u_g - Lf[1, 3]]))
+        cmd = _solve2(Adec, jnp.stack([u_V - Lf[0, 3], u_g - Lf[1, 3]]))
         xc_dot = FLState(
             ref_V=dV,
             ref_gamma=dg,
