@@ -68,6 +68,7 @@ def test_the_suite_runs_with_the_import_defaults():
     # conftest imports hsvjax before the first computation; CI's environment sets no XLA_FLAGS
     flags = os.environ.get("XLA_FLAGS", "")
     if xf._jaxlib_version() in xf._TESTED and os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
+        # added here, or by the process this one inherited its environment from (xdist's
+        # controller): either way the option is set
         assert "xla_cpu_enable_concurrency_optimized_scheduler" in flags
-        if xf.SCHEDULER_FLAG in flags:
-            assert xf.APPLIED == [xf.SCHEDULER_FLAG]
+        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG}
