@@ -93,9 +93,11 @@ def apply_defaults(environ=None, version=None) -> list[str]:
     (``--xla_cpu_enable_concurrency_optimized_scheduler=false``) when that is still possible.
 
     Why: with XLA's default scheduler a simulation of the γ step (661 solver steps, one vehicle)
-    ran in 55–58 ms; without its concurrency optimisation in 29 ms, and the 3-vehicle tuning
-    objective of ``tuning/optimize_gains.py`` in 0.045 s instead of 0.116 s (2 cores, jaxlib
-    0.10.2, results identical). Vmapped ensembles of 64 and 256 vehicles ran as fast either way.
+    took 70 ms wall and 137 ms of CPU on 2 idle cores; without its concurrency optimisation 37 ms
+    and 37 ms, and the 3-vehicle tuning objective of ``tuning/optimize_gains.py`` 46 ms instead
+    of 90 ms (jaxlib 0.10.2, results identical). Large vmapped batches are about even: 256
+    vehicles on 100 s of the climb ran in 7.5 s instead of 8.2 s, 256 on the γ step in 1.44 s
+    instead of 1.15 s (there XLA's concurrency kept 1.7 cores busy).
 
     It is skipped, silently, when JAX's backend has already started (import hsvjax before your
     first JAX computation to get it), when ``XLA_FLAGS`` already sets the option (set

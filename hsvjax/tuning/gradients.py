@@ -116,14 +116,13 @@ class Reverse(AbstractGradientMode):
 
 class Auto(AbstractGradientMode):
     """:class:`Forward` for at most ``max_forward`` free parameters (scalar entries), else
-    :class:`Reverse`; always reverse under a line-search optimiser. The default 16 is a little
-    below where the two modes cost the same on the γ-step tuning problem of
-    ``tuning/optimize_gains.py``, measured by ``benchmarks/gradient_cost.py`` on one vehicle
-    (forward: 2.98 evaluations for 4 parameters, 5.49 for 32, so about 2.6 + 0.09 p; reverse with
-    sized checkpoints: 4.38 for 32; equal near 20 parameters). On Parker et al.'s climb (10 LQR
-    weights) forward mode cost 3.55 evaluations against reverse's 9.62. Forward mode also compiles
-    faster there (48 s against 95 s) and stores no trajectory. ``checkpoints`` of the reverse mode: ``"auto"``
-    (default) sizes them to the problem's runs by :func:`checkpoints_for` when the gradient is
+    :class:`Reverse`; always reverse under a line-search optimiser. The default 16 is below
+    where the two modes cost the same on the γ-step tuning problem of ``tuning/optimize_gains.py``
+    (``benchmarks/gradient_cost.py``, one vehicle: forward about 2.6 + 0.09 p evaluations, 5.49
+    at 32 parameters against 4.38 for reverse with sized checkpoints; 6.45 against 5.97 after the
+    vector field got cheaper). On Parker et al.'s climb (10 LQR weights) forward mode costs 5.85
+    evaluations against reverse's 14.2, compiles in 30 s against 72 s and stores no trajectory.
+    ``checkpoints`` of the reverse mode: ``"auto"`` (default) sizes them to the problem's runs by :func:`checkpoints_for` when the gradient is
     first taken (one extra forward simulation, compiled once; halves the reverse-mode cost against
     diffrax's default on the 32-parameter benchmark), an int fixes them, ``None`` leaves diffrax's
     default."""
