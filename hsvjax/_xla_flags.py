@@ -14,6 +14,16 @@ FLAG = "--xla_cpu_use_fusion_emitters=false"
 # independent kernels on the thread pool. For the solver loops here (hundreds of tiny kernels per
 # step) the hand-offs between threads cost far more than they save.
 SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+# XLA's CPU compiler turns a while loop whose body touches fewer bytes than this threshold (and
+# calls no custom call, e.g. LAPACK) into one native function: the loop runs without the
+# runtime's per-kernel dispatch. XLA's default is 1024 bytes, which no solver loop here is under.
+# 10^6 bytes takes the solver loops of a single simulation and of small ensembles (a few
+# vehicles, a forward-mode gradient with a few tangents), and leaves large vmapped batches to the
+# runtime, whose kernels vectorise them better (see apply_defaults).
+SMALL_LOOP_BYTES = 1_000_000
+SMALL_LOOP_FLAG = (
+    f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+)
 # XLA's CPU client sizes its thread pools from these environment variables, in this order (else
 # from the core count), when the backend starts; NPROC is the older name.
 THREADS_ENV = "PJRT_NPROC"
@@ -173,7 +183,7 @@ def apply_defaults(environ=None, version=None) -> list[str]:
     environ = os.environ if environ is None else environ
     if environ.get("HSVJAX_XLA_DEFAULTS", "1") == "0":
         return []
-    added = [SCHEDULER_FLAG] if _add_flag(SCHEDULER_FLAG, environ, version) else []
+    added = [f for f in (SCHEDULER_FLAG, SMALL_LOOP_FLAG) if _add_flag(f, environ, version)]
     if environ is os.environ:
         APPLIED.extend(added)
     return added

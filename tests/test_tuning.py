@@ -222,6 +222,24 @@ def test_risk_measures_against_numpy():
         tu.Ensemble(_PDStepCost(), hj.presets.three_mode(), risk="cvar")
 
 
+def test_ensemble_batching_gives_the_same_costs(veh3):
+    # members one at a time (the default up to SEQUENTIAL_UP_TO), in batches with a remainder,
+    # or all vmapped: the same per-member costs, and each equal to the member on its own
+    vehicles = hj.uncertainty.scale_model(("Iyy",), rel=0.2).sample_vehicles(
+        veh3, jax.random.key(5), 5
+    )
+    gains = {"Kp": jnp.asarray(2.0), "Kd": jnp.asarray(1.5)}
+    cost = _PDStepCost()
+    alone = [float(cost(gains, jax.tree.map(lambda x: x[i], vehicles))) for i in range(5)]
+    for size in (None, 1, 2, 5, 7):
+        ens = tu.Ensemble(cost, vehicles, batch_size=size)
+        np.testing.assert_allclose(np.asarray(ens.costs(gains)), alone, rtol=1e-12)
+    assert tu.SEQUENTIAL_UP_TO >= 3
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="batch_size"):
+            tu.Ensemble(cost, vehicles, batch_size=bad)
+
+
 def test_scale_model_sampler_is_order_independent(veh3):
     model = hj.uncertainty.scale_model(("m", "Iyy"), rel=0.05)
     a = model.sample_vehicles(veh3, jax.random.key(0), 6)

@@ -44,25 +44,33 @@ def test_the_suite_runs_with_it():
         assert xf.FLAG in os.environ.get("XLA_FLAGS", "")
 
 
-def test_import_defaults_add_the_scheduler_flag_where_measured():
+def test_import_defaults_add_their_flags_where_measured():
+    both = [xf.SCHEDULER_FLAG, xf.SMALL_LOOP_FLAG]
     env = {}
-    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
-    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
+    assert xf.apply_defaults(env, (0, 10)) == both
+    assert env["XLA_FLAGS"] == " ".join(both)
     assert xf.apply_defaults(env, (0, 10)) == []  # once only
-    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
+    assert env["XLA_FLAGS"] == " ".join(both)
     for version in ((0, 4), (0, 11), (1, 0)):
         env = {}
         assert xf.apply_defaults(env, version) == [] and "XLA_FLAGS" not in env
     env = {"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
-    assert xf.apply_defaults(env, (0, 10)) == []
-    assert env["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+    assert xf.apply_defaults(env, (0, 10)) == [xf.SMALL_LOOP_FLAG]
+    assert env["XLA_FLAGS"] == (
+        "--xla_cpu_enable_concurrency_optimized_scheduler=true " + xf.SMALL_LOOP_FLAG
+    )
+    # XLA keeps one map of backend options: the user's own map stands, not merged with ours
+    user = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
+    env = {"XLA_FLAGS": user}
+    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
+    assert env["XLA_FLAGS"] == user + " " + xf.SCHEDULER_FLAG
     env = {"HSVJAX_XLA_DEFAULTS": "0"}
     assert xf.apply_defaults(env, (0, 10)) == [] and "XLA_FLAGS" not in env
     # both settings together: each keeps to its own option
     env = {}
     xf.apply_defaults(env, (0, 10))
     assert hj.prefer_compile_speed(env, (0, 10))
-    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG + " " + xf.FLAG
+    assert env["XLA_FLAGS"] == " ".join(both + [xf.FLAG])
 
 
 def test_the_suite_runs_with_the_import_defaults():
@@ -70,9 +78,29 @@ def test_the_suite_runs_with_the_import_defaults():
     flags = os.environ.get("XLA_FLAGS", "")
     if xf._jaxlib_version() in xf._TESTED and os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
         # added here, or by the process this one inherited its environment from (xdist's
-        # controller): either way the option is set
+        # controller): either way the options are set
         assert "xla_cpu_enable_concurrency_optimized_scheduler" in flags
-        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG}
+        assert xf.SMALL_LOOP_FLAG in flags
+        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG, xf.SMALL_LOOP_FLAG}
+
+
+def _compiled_text(n_bytes):
+    """XLA's compiled program of a while loop whose carry is ``n_bytes`` of float64."""
+    x = jax.numpy.zeros(n_bytes // 8)
+    loop = lambda x: jax.lax.fori_loop(0, 50, lambda i, x: jax.numpy.sin(x) + i, x)
+    return jax.jit(loop).lower(x).compile().as_text()
+
+
+def test_small_loops_compile_to_one_function_and_large_ones_do_not():
+    # the threshold reaches XLA (an option it did not know would abort, or be ignored): a loop
+    # whose body touches about 10 kB is one native function, one touching about 16 MB is left to
+    # the runtime
+    if xf._jaxlib_version() not in xf._TESTED or xf.SMALL_LOOP_FLAG not in os.environ.get(
+        "XLA_FLAGS", ""
+    ):
+        pytest.skip("hsvjax's XLA defaults are not in effect here")
+    assert 'xla_cpu_small_call="true"' in _compiled_text(5_000)
+    assert 'xla_cpu_small_call="true"' not in _compiled_text(8_000_000)
 
 
 def test_single_thread_sets_the_pool_size_where_measured():

@@ -244,20 +244,41 @@ class Nominal(eqx.Module):
         return self.cost.report(ctrl, self.veh)
 
 
+# Ensembles up to this many members are simulated one member at a time by default (Ensemble).
+SEQUENTIAL_UP_TO = 8
+
+
 class Ensemble(eqx.Module):
     """A per-vehicle cost over an ensemble, aggregated by a risk measure (default
     :class:`~hsvjax.tuning.Mean`; e.g. ``CVaR(0.8)``): over a fixed batch ``vehicles`` (leading
     axis on every leaf), or over ``n`` vehicles drawn by ``sampler(key, n)`` afresh for every key
-    (for ``resample=True`` in :func:`hsvjax.tuning.optimize`)."""
+    (for ``resample=True`` in :func:`hsvjax.tuning.optimize`).
+
+    ``batch_size``: members simulated together in one vmapped batch; the batches run one after
+    another (``jax.lax.map``). Default: one member at a time for ensembles of up to
+    :data:`SEQUENTIAL_UP_TO` members, else all together. One member's solver loop compiles to a
+    single native function (see ``hsvjax._xla_flags.SMALL_LOOP_FLAG``), which a vmapped loop
+    cannot when its members save their outputs at different steps. Measured on the γ step (2
+    cores, one XLA thread): 3 members took 7.0 ms one at a time against 10.9 ms vmapped (the
+    4-gain forward-mode gradient 30 against 44 ms), 16 members 35.8 against 35.5 ms. The costs are
+    the same either way."""
 
     cost: eqx.Module
     vehicles: Vehicle | None
     risk: AbstractRisk
     sampler: Callable | None = eqx.field(static=True)
     n: int = eqx.field(static=True)
+    batch_size: int | None = eqx.field(static=True)
 
     def __init__(
-        self, cost, vehicles=None, *, risk: AbstractRisk | None = None, sampler=None, n: int = 0
+        self,
+        cost,
+        vehicles=None,
+        *,
+        risk: AbstractRisk | None = None,
+        sampler=None,
+        n: int = 0,
+        batch_size: int | None = None,
     ):
         if risk is not None and not isinstance(risk, AbstractRisk):
             raise TypeError(
@@ -266,6 +287,7 @@ class Ensemble(eqx.Module):
             )
         self.cost, self.vehicles, self.sampler, self.n = cost, vehicles, sampler, n
         self.risk = Mean() if risk is None else risk
+        self.batch_size = batch_size
 
     def __check_init__(self):
         if (self.vehicles is None) == (self.sampler is None):
@@ -274,6 +296,15 @@ class Ensemble(eqx.Module):
             )
         if self.sampler is not None and self.n < 1:
             raise ValueError("Ensemble with a sampler needs n >= 1 members.")
+        if self.batch_size is not None and (
+            isinstance(self.batch_size, bool)
+            or not isinstance(self.batch_size, int)
+            or self.batch_size < 1
+        ):
+            raise ValueError(
+                f"Ensemble: batch_size must be a positive number of members or None, got "
+                f"{self.batch_size!r}."
+            )
 
     def members(self, key=None):
         """The vehicles (drawn from ``key`` for a resampling ensemble)."""
@@ -285,7 +316,15 @@ class Ensemble(eqx.Module):
 
     def costs(self, ctrl, key=None):
         """Per-member costs."""
-        return jax.vmap(lambda v: self.cost(ctrl, v))(self.members(key))
+        members = self.members(key)
+        n = jax.tree_util.tree_leaves(members)[0].shape[0]
+        size = self.batch_size
+        if size is None:
+            size = 1 if n <= SEQUENTIAL_UP_TO else n
+        one = lambda v: self.cost(ctrl, v)
+        if size >= n:
+            return jax.vmap(one)(members)
+        return jax.lax.map(one, members, batch_size=size)
 
     def __call__(self, ctrl, key=None):
         return self.risk(self.costs(ctrl, key))
