@@ -111,7 +111,13 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--ensemble", type=int, default=3)
     p.add_argument("--repeat", type=int, default=3)
-    p.add_argument("--modes", default="forward,reverse,reverse-sized")
+    p.add_argument(
+        "--modes",
+        default=None,
+        help="comma-separated, of forward, reverse (diffrax's default checkpoints), reverse-sized "
+        "(default: all three; reverse is left out under native loops, where its recomputation "
+        "is not safe: see hj.prefer_native_loops)",
+    )
     p.add_argument("--pairs", type=int, default=9, help="alternating timing pairs per mode")
     p.add_argument(
         "--optimize-steps", type=int, default=8, help="also time tu.optimize's steps (0: skip)"
@@ -137,9 +143,20 @@ def main(argv=None):
         help="keep XLA's CPU thread pool (default: hj.prefer_single_thread(), as the main job "
         "tuning/optimize_gains.py does)",
     )
+    p.add_argument(
+        "--no-native-loops",
+        action="store_true",
+        help="leave the solver loops to XLA's runtime (default: hj.prefer_native_loops(), as the "
+        "main job does)",
+    )
     args = p.parse_args(argv)
     if not args.xla_threads:
         hj.prefer_single_thread()
+    if not args.no_native_loops:
+        hj.prefer_native_loops()
+    if args.modes is None:
+        native = hj._xla_flags.native_loops_active()
+        args.modes = "forward,reverse-sized" if native else "forward,reverse,reverse-sized"
     if args.prefer_compile_speed and not hj.prefer_compile_speed():
         print("prefer_compile_speed() did not apply (see its warning)", flush=True)
     hj.enable_x64()

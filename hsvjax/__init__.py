@@ -38,6 +38,7 @@ from ._vehicle_io import save_vehicle as save_vehicle
 from ._vehicle_io import vehicle_from_dict as vehicle_from_dict
 from ._vehicle_io import vehicle_to_dict as vehicle_to_dict
 from ._xla_flags import prefer_compile_speed as prefer_compile_speed
+from ._xla_flags import prefer_native_loops as prefer_native_loops
 from ._xla_flags import prefer_single_thread as prefer_single_thread
 
 try:

@@ -1,7 +1,8 @@
-"""XLA settings for hsvjax's programs: two opt-in ones, for compile-bound work
-(:func:`prefer_compile_speed`) and for small programs run one at a time
-(:func:`prefer_single_thread`), and a default one that hsvjax applies when it is imported
-(:func:`apply_defaults`: XLA's CPU scheduler without its concurrency optimisation)."""
+"""XLA settings for hsvjax's programs: three opt-in ones, for compile-bound work
+(:func:`prefer_compile_speed`), for small programs run one at a time (:func:`prefer_single_thread`)
+and for solver loops compiled into one native function each (:func:`prefer_native_loops`), and a
+default one that hsvjax applies when it is imported (:func:`apply_defaults`: XLA's CPU scheduler
+without its concurrency optimisation)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 # runtime's per-kernel dispatch. XLA's default is 1024 bytes, which no solver loop here is under.
 # 10^6 bytes takes the solver loops of a single simulation and of small ensembles (a few
 # vehicles, a forward-mode gradient with a few tangents), and leaves large vmapped batches to the
-# runtime, whose kernels vectorise them better (see apply_defaults).
+# runtime, whose kernels vectorise them better (see prefer_native_loops).
 SMALL_LOOP_BYTES = 1_000_000
 SMALL_LOOP_FLAG = (
     f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
@@ -134,6 +135,64 @@ def prefer_single_thread(environ=None, version=None) -> bool:
     return True
 
 
+def prefer_native_loops(environ=None, version=None) -> bool:
+    """Compile each small solver loop into one native function: add :data:`SMALL_LOOP_FLAG`
+    (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000``) to
+    ``XLA_FLAGS``.
+
+    Why. XLA's CPU runtime dispatches every kernel of a loop body separately (about 50–70 ns
+    each on the project's machine), and one solver step is hundreds of small kernels. XLA can
+    instead compile a while loop whose body touches fewer bytes than a threshold, and calls no
+    custom call (LAPACK), into one native function. Its own threshold, 1024 bytes, takes none of
+    hsvjax's solver loops; 10^6 bytes takes those of one simulation and of a few vehicles, and
+    leaves large vmapped batches to the runtime, whose kernels vectorise them better. Measured on
+    2 cores, one XLA thread, jaxlib 0.10.2, back to back: the γ step on one vehicle 14.0 → 4.0 ms,
+    its reverse-mode gradient with checkpoints sized to the run 91 → 16 ms; the main job's
+    3-vehicle objective 33 → 11 ms (7.0 ms with :class:`hsvjax.tuning.Ensemble` running its
+    members one at a time), its 4-gain forward-mode gradient 89 → 45 ms (30 ms). With 10^8
+    bytes a 256-member ensemble of the climb ran at 46 instead of 51 simulations/s; with 10^6 it
+    is not affected.
+
+    Why it is not the default. The native loops round some operations differently in the last
+    bits from XLA's ordinary kernels (a cost agreed to 2e-10), and a program can mix both: a loop
+    that holds a LAPACK call or a vmapped scatter is not converted. Everything that runs a
+    computation once is fine. What breaks is recomputation that must repeat the first pass bit
+    for bit: diffrax's ``RecursiveCheckpointAdjoint`` with fewer checkpoints than solver steps
+    (its default) recomputes the forward pass from checkpoints in the backward pass, and when the
+    recomputed steps round differently the adaptive solver can accept a different step. Then the
+    gradient is wrong: 0.09 % on a 3 s adaptive-backstepping case at ``rtol = 1e-10`` (its forward
+    pass took 1424 steps in the gradient program and 1425 in the evaluation). Forward mode
+    (``tu.Forward``, ``diffrax.ForwardMode``) and reverse mode with at least as many checkpoints
+    as steps (``tu.Reverse(checkpoints=N)``; ``tu.Auto`` sizes them so) recompute nothing and
+    gave the same gradients as without the flag. So call it for tuning through
+    :mod:`hsvjax.tuning` and for simulations and sweeps; do not combine it with your own
+    ``jax.grad`` through ``hj.simulate`` on diffrax's default checkpoints.
+
+    Call it at program start, before JAX's first computation; it warns and does nothing if the
+    backend has already started. It does nothing when ``XLA_FLAGS`` already sets
+    ``--xla_backend_extra_options`` (XLA keeps one map of those: add
+    ``xla_cpu_small_while_loop_byte_threshold`` to yours) and on jaxlib versions other than the
+    one it was measured on (0.10). The main job (``tuning/optimize_gains.py``) calls it. Returns
+    whether the flag was added; ``environ`` and ``version`` are for tests.
+    """
+    added = _add_flag(SMALL_LOOP_FLAG, environ, version)
+    if added is None:
+        warnings.warn(
+            "prefer_native_loops: JAX's backend has already started, so XLA_FLAGS is not read "
+            "again; call it at program start, before the first computation.",
+            stacklevel=2,
+        )
+        return False
+    return added
+
+
+def native_loops_active(environ=None) -> bool:
+    """Whether ``XLA_FLAGS`` raises XLA's small-loop threshold (as :func:`prefer_native_loops`
+    does), read from the environment of this process."""
+    environ = os.environ if environ is None else environ
+    return "xla_cpu_small_while_loop_byte_threshold" in environ.get("XLA_FLAGS", "")
+
+
 def pool_size(environ=None) -> int | None:
     """The size XLA's CPU client gives its thread pools when ``PJRT_NPROC`` or ``NPROC`` sets it
     (as :func:`prefer_single_thread` does), read as XLA reads them; None: one thread per core."""
@@ -179,11 +238,12 @@ def apply_defaults(environ=None, version=None) -> list[str]:
     environment variable ``HSVJAX_XLA_DEFAULTS`` is ``0``, and on jaxlib versions other than 0.10
     (XLA aborts on a flag it does not know). Returns the flags added (also kept in
     :data:`APPLIED`); subprocesses started later (notebook kernels, Dask workers) inherit them.
+    :func:`prefer_native_loops` is faster still but not a default (see there why).
     """
     environ = os.environ if environ is None else environ
     if environ.get("HSVJAX_XLA_DEFAULTS", "1") == "0":
         return []
-    added = [f for f in (SCHEDULER_FLAG, SMALL_LOOP_FLAG) if _add_flag(f, environ, version)]
+    added = [SCHEDULER_FLAG] if _add_flag(SCHEDULER_FLAG, environ, version) else []
     if environ is os.environ:
         APPLIED.extend(added)
     return added

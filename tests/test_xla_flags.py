@@ -44,33 +44,25 @@ def test_the_suite_runs_with_it():
         assert xf.FLAG in os.environ.get("XLA_FLAGS", "")
 
 
-def test_import_defaults_add_their_flags_where_measured():
-    both = [xf.SCHEDULER_FLAG, xf.SMALL_LOOP_FLAG]
+def test_import_defaults_add_the_scheduler_flag_where_measured():
     env = {}
-    assert xf.apply_defaults(env, (0, 10)) == both
-    assert env["XLA_FLAGS"] == " ".join(both)
+    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
     assert xf.apply_defaults(env, (0, 10)) == []  # once only
-    assert env["XLA_FLAGS"] == " ".join(both)
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
     for version in ((0, 4), (0, 11), (1, 0)):
         env = {}
         assert xf.apply_defaults(env, version) == [] and "XLA_FLAGS" not in env
     env = {"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
-    assert xf.apply_defaults(env, (0, 10)) == [xf.SMALL_LOOP_FLAG]
-    assert env["XLA_FLAGS"] == (
-        "--xla_cpu_enable_concurrency_optimized_scheduler=true " + xf.SMALL_LOOP_FLAG
-    )
-    # XLA keeps one map of backend options: the user's own map stands, not merged with ours
-    user = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
-    env = {"XLA_FLAGS": user}
-    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
-    assert env["XLA_FLAGS"] == user + " " + xf.SCHEDULER_FLAG
+    assert xf.apply_defaults(env, (0, 10)) == []
+    assert env["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
     env = {"HSVJAX_XLA_DEFAULTS": "0"}
     assert xf.apply_defaults(env, (0, 10)) == [] and "XLA_FLAGS" not in env
     # both settings together: each keeps to its own option
     env = {}
     xf.apply_defaults(env, (0, 10))
     assert hj.prefer_compile_speed(env, (0, 10))
-    assert env["XLA_FLAGS"] == " ".join(both + [xf.FLAG])
+    assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG + " " + xf.FLAG
 
 
 def test_the_suite_runs_with_the_import_defaults():
@@ -78,29 +70,82 @@ def test_the_suite_runs_with_the_import_defaults():
     flags = os.environ.get("XLA_FLAGS", "")
     if xf._jaxlib_version() in xf._TESTED and os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
         # added here, or by the process this one inherited its environment from (xdist's
-        # controller): either way the options are set
+        # controller): either way the option is set
         assert "xla_cpu_enable_concurrency_optimized_scheduler" in flags
-        assert xf.SMALL_LOOP_FLAG in flags
-        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG, xf.SMALL_LOOP_FLAG}
+        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG}
 
 
-def _compiled_text(n_bytes):
-    """XLA's compiled program of a while loop whose carry is ``n_bytes`` of float64."""
-    x = jax.numpy.zeros(n_bytes // 8)
-    loop = lambda x: jax.lax.fori_loop(0, 50, lambda i, x: jax.numpy.sin(x) + i, x)
+def test_native_loops_flag_where_measured_and_never_over_the_users_map():
+    env = {}
+    assert hj.prefer_native_loops(env, (0, 10)) and xf.native_loops_active(env)
+    assert env["XLA_FLAGS"] == xf.SMALL_LOOP_FLAG
+    assert not hj.prefer_native_loops(env, (0, 10))  # once only
+    for version in ((0, 4), (0, 11), (1, 0)):
+        env = {}
+        assert not hj.prefer_native_loops(env, version) and "XLA_FLAGS" not in env
+    # XLA keeps one map of backend options: the user's own map stands, not merged with ours
+    user = "--xla_backend_extra_options=xla_cpu_enable_fast_min_max=1"
+    env = {"XLA_FLAGS": user}
+    assert not hj.prefer_native_loops(env, (0, 10)) and env["XLA_FLAGS"] == user
+    assert not xf.native_loops_active(env)
+    # the suite itself runs without it (a test differentiates through diffrax's default
+    # checkpoints, which the native loops can break; see prefer_native_loops)
+    assert not xf.native_loops_active()
+
+
+def test_native_loops_too_late_warns(monkeypatch):
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.warns(UserWarning, match="already started"):
+        assert not hj.prefer_native_loops(version=(0, 10))
+    assert os.environ["XLA_FLAGS"] == ""
+
+
+_NATIVE_CHILD = """
+import sys
+import hsvjax as hj
+native = sys.argv[1] == "1"
+if native:
+    assert hj.prefer_native_loops()
+hj.enable_x64()
+import jax, jax.numpy as jnp
+def text(n_bytes):
+    x = jnp.zeros(n_bytes // 8)
+    loop = lambda x: jax.lax.fori_loop(0, 50, lambda i, x: jnp.sin(x) + i, x)
     return jax.jit(loop).lower(x).compile().as_text()
+small = 'xla_cpu_small_call="true"'
+print(int(small in text(5_000)), int(small in text(8_000_000)))
+veh = hj.presets.three_mode()
+sc = hj.scenarios.get("fpa_step", veh).with_duration(1.0, n_save=11)
+res = hj.simulate(veh, hj.controllers.Hierarchical.new(veh), sc)
+print(repr(float(res.x.gamma[-1])), int(res.num_steps))
+"""
 
 
-def test_small_loops_compile_to_one_function_and_large_ones_do_not():
-    # the threshold reaches XLA (an option it did not know would abort, or be ignored): a loop
-    # whose body touches about 10 kB is one native function, one touching about 16 MB is left to
-    # the runtime
-    if xf._jaxlib_version() not in xf._TESTED or xf.SMALL_LOOP_FLAG not in os.environ.get(
-        "XLA_FLAGS", ""
-    ):
-        pytest.skip("hsvjax's XLA defaults are not in effect here")
-    assert 'xla_cpu_small_call="true"' in _compiled_text(5_000)
-    assert 'xla_cpu_small_call="true"' not in _compiled_text(8_000_000)
+@pytest.mark.skipif(xf._jaxlib_version() not in xf._TESTED, reason="measured on jaxlib 0.10")
+def test_native_loops_reach_xla_and_simulate_the_same():
+    # in child processes (XLA reads its flags once): with the flag a loop touching about 10 kB
+    # compiles to one native function and one touching about 16 MB does not; without it
+    # neither does; and a short simulation ends at the same gamma to rounding, in as many steps
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = {}
+    for native in ("1", "0"):
+        run = subprocess.run(
+            [sys.executable, "-c", _NATIVE_CHILD, native],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert run.returncode == 0, run.stderr[-3000:]
+        out[native] = run.stdout.split()
+    assert out["1"][:2] == ["1", "0"] and out["0"][:2] == ["0", "0"]
+    g1, g0 = float(out["1"][2]), float(out["0"][2])
+    assert abs(g1 - g0) <= 1e-9 * abs(g0) and abs(g0) > 1e-4
+    assert out["1"][3] == out["0"][3]
 
 
 def test_single_thread_sets_the_pool_size_where_measured():
@@ -144,3 +189,34 @@ def test_the_suite_runs_single_threaded():
                 pass
         pool = sum(n.endswith("XLAEigen") for n in names)
         assert pool == int(want), names
+
+
+def test_reverse_on_default_checkpoints_warns_under_native_loops(monkeypatch):
+    from hsvjax import tuning as tu
+
+    # prepare only swaps the adjoint of the SimulationCosts inside (nothing is simulated here)
+    problem = {"cost": tu.SimulationCost(hj.scenarios.get("fpa_step"))}
+    monkeypatch.setenv("XLA_FLAGS", xf.SMALL_LOOP_FLAG)
+    with pytest.warns(UserWarning, match="checkpoints"):
+        tu.Reverse().prepare(problem)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tu.Reverse(checkpoints=500).prepare(problem)  # sized: nothing recomputed, no warning
+        tu.Reverse().prepare({"no simulation": 1.0})
+        monkeypatch.setenv("XLA_FLAGS", "")
+        tu.Reverse().prepare(problem)
+
+
+def test_auto_keeps_forward_mode_to_few_parameters_under_native_loops(monkeypatch):
+    from hsvjax import tuning as tu
+
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert tu.Auto().forward_limit() == tu.gradients.RUNTIME_MAX_FORWARD == 16
+    assert isinstance(tu.Auto().resolve(10), tu.Forward)
+    monkeypatch.setenv("XLA_FLAGS", xf.SMALL_LOOP_FLAG)
+    assert tu.Auto().forward_limit() == tu.gradients.NATIVE_MAX_FORWARD == 4
+    assert isinstance(tu.Auto().resolve(4), tu.Forward)
+    assert isinstance(tu.Auto().resolve(10), tu.Reverse)
+    assert isinstance(tu.Auto(max_forward=16).resolve(10), tu.Forward)  # the user's limit stands

@@ -233,7 +233,8 @@ def main(argv=None):
         "--gradient",
         default="auto",
         choices=("auto", "forward", "reverse"),
-        help="auto (forward mode for up to 16 free parameters, else reverse) | forward | reverse",
+        help="auto (forward mode for up to 16 free parameters, else reverse) | forward | reverse "
+        "(checkpointed, checkpoints sized to the run)",
     )
     p.add_argument(
         "--method",
@@ -259,12 +260,20 @@ def main(argv=None):
         help="keep XLA's CPU thread pool (by default the job calls hj.prefer_single_thread(): "
         "its programs are small and run one at a time)",
     )
+    p.add_argument(
+        "--no-native-loops",
+        action="store_true",
+        help="leave XLA's solver loops to its runtime (by default the job calls "
+        "hj.prefer_native_loops(): each small solver loop compiles to one native function)",
+    )
     args = p.parse_args(argv)
 
     if not args.xla_default_emitters and args.ensemble <= 32:
         hj.prefer_compile_speed()  # before the first computation (XLA reads its flags once)
     if not args.xla_threads:
         hj.prefer_single_thread()
+    if not args.no_native_loops:
+        hj.prefer_native_loops()
     hj.enable_x64()
     hj.enable_compilation_cache(
         os.environ.get(
@@ -290,7 +299,7 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     optimizer = tu.default_optimizer(args.lr) if args.method == "adam" else optax.lbfgs()
-    gradient = dict(auto=tu.Auto(), forward=tu.Forward(), reverse=tu.Reverse())[args.gradient]
+    gradient = dict(auto=tu.Auto(), forward=tu.Forward(), reverse=tu.Auto(max_forward=0))[args.gradient]
     res = tu.optimize(
         problem,
         optimizer,

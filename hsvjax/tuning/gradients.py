@@ -10,12 +10,14 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
+import warnings
 
 import diffrax
 import equinox as eqx
 import jax
 import numpy as np
 
+from .. import _xla_flags
 from .objectives import SimulationCost
 from .problem import Problem
 
@@ -106,6 +108,18 @@ class Reverse(AbstractGradientMode):
         return self
 
     def prepare(self, problem):
+        if (
+            self.checkpoints is None
+            and _xla_flags.native_loops_active()
+            and _has_simulation(problem)
+        ):
+            warnings.warn(
+                "Reverse(checkpoints=None) under hj.prefer_native_loops(): diffrax's default "
+                "checkpoints recompute the forward pass, which native loops need not repeat bit "
+                "for bit, and the gradient can then be wrong. Give checkpoints of about the "
+                "solver steps of a run (tu.checkpoints_for), or use tu.Auto() or tu.Forward().",
+                stacklevel=2,
+            )
         return _set_adjoint(
             problem, diffrax.RecursiveCheckpointAdjoint(checkpoints=self.checkpoints)
         )
@@ -114,20 +128,37 @@ class Reverse(AbstractGradientMode):
         return jax.value_and_grad(fn)(params)
 
 
+# Auto's forward-mode limits (free parameters), on XLA's runtime and under native loops.
+RUNTIME_MAX_FORWARD = 16
+NATIVE_MAX_FORWARD = 4
+
+
 class Auto(AbstractGradientMode):
     """:class:`Forward` for at most ``max_forward`` free parameters (scalar entries), else
-    :class:`Reverse`; always reverse under a line-search optimiser. The default 16 is below
-    where the two modes cost the same on the γ-step tuning problem of ``tuning/optimize_gains.py``
-    (``benchmarks/gradient_cost.py``, one vehicle: forward about 2.6 + 0.09 p evaluations, 5.49
-    at 32 parameters against 4.38 for reverse with sized checkpoints; 6.45 against 5.97 after the
-    vector field got cheaper). On Parker et al.'s climb (10 LQR weights) forward mode costs 5.85
-    evaluations against reverse's 14.2, compiles in 30 s against 72 s and stores no trajectory.
-    ``checkpoints`` of the reverse mode: ``"auto"`` (default) sizes them to the problem's runs by :func:`checkpoints_for` when the gradient is
-    first taken (one extra forward simulation, compiled once; halves the reverse-mode cost against
-    diffrax's default on the 32-parameter benchmark), an int fixes them, ``None`` leaves diffrax's
-    default."""
+    :class:`Reverse`; always reverse under a line-search optimiser. ``max_forward=None``
+    (default): 16, or 4 under :func:`hsvjax.prefer_native_loops`.
 
-    max_forward: int = 16
+    Why 16 on XLA's runtime: below where the two modes cost the same on the γ-step tuning problem
+    of ``tuning/optimize_gains.py`` (``benchmarks/gradient_cost.py``, one vehicle: forward about
+    2.6 + 0.09 p evaluations, 5.49 at 32 parameters against 4.38 for reverse with sized
+    checkpoints; 6.45 against 5.97 after the vector field got cheaper). On Parker et al.'s climb
+    (10 LQR weights) forward mode costs 5.85 evaluations against reverse's 14.2, compiles in 30 s
+    against 72 s and stores no trajectory. The runtime's per-kernel dispatch, not the arithmetic,
+    set those costs, and the tangents rode along almost free.
+
+    Why 4 under native loops: there the arithmetic is the cost, and every tangent adds most of an
+    evaluation (3 vehicles, 2 cores, 2026-12-19): on the γ step forward mode costs 3.4
+    evaluations at 4 parameters and 29 at 32, reverse with sized checkpoints 4.3 and 4.1; on the
+    climb's 10 LQR weights forward costs 15.4 and reverse 4.4 (0.36 s, against 1.92 s on the
+    runtime).
+
+    ``checkpoints`` of the reverse mode: ``"auto"`` (default) sizes them to the problem's runs by
+    :func:`checkpoints_for` when the gradient is first taken (one extra forward simulation,
+    compiled once; halves the reverse-mode cost against diffrax's default on the 32-parameter
+    benchmark, and recomputes nothing, which native loops need), an int fixes them, ``None``
+    leaves diffrax's default."""
+
+    max_forward: int | None = None
     checkpoints: int | str | None = "auto"
 
     def __check_init__(self):
@@ -136,8 +167,14 @@ class Auto(AbstractGradientMode):
                 f"Auto(checkpoints={self.checkpoints!r}): give 'auto', a positive int or None."
             )
 
+    def forward_limit(self) -> int:
+        """The most free parameters differentiated in forward mode (``max_forward`` resolved)."""
+        if self.max_forward is not None:
+            return self.max_forward
+        return NATIVE_MAX_FORWARD if _xla_flags.native_loops_active() else RUNTIME_MAX_FORWARD
+
     def resolve(self, n_params, line_search=False):
-        if line_search or n_params > self.max_forward:
+        if line_search or n_params > self.forward_limit():
             return Reverse(None if self.checkpoints == "auto" else self.checkpoints)
         return Forward()
 
