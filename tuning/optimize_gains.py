@@ -299,7 +299,9 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     optimizer = tu.default_optimizer(args.lr) if args.method == "adam" else optax.lbfgs()
-    gradient = dict(auto=tu.Auto(), forward=tu.Forward(), reverse=tu.Auto(max_forward=0))[args.gradient]
+    gradient = dict(auto=tu.Auto(), forward=tu.Forward(), reverse=tu.Auto(max_forward=0))[
+        args.gradient
+    ]
     res = tu.optimize(
         problem,
         optimizer,

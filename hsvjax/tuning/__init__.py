@@ -48,8 +48,8 @@ from .lyapunov import lyapunov_derivative as lyapunov_derivative
 from .lyapunov import lyapunov_function as lyapunov_function
 from .lyapunov import max_K2_original as max_K2_original
 from .lyapunov import random_gain_search as random_gain_search
-from .objectives import CostWeights as CostWeights
 from .objectives import SEQUENTIAL_UP_TO as SEQUENTIAL_UP_TO
+from .objectives import CostWeights as CostWeights
 from .objectives import Ensemble as Ensemble
 from .objectives import LyapunovCost as LyapunovCost
 from .objectives import LyapunovObjective as LyapunovObjective
