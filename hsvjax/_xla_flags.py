@@ -164,7 +164,7 @@ def prefer_native_loops(environ=None, version=None) -> bool:
     pass took 1424 steps in the gradient program and 1425 in the evaluation). Forward mode
     (``tu.Forward``, ``diffrax.ForwardMode``) and reverse mode with at least as many checkpoints
     as steps (``tu.Reverse(checkpoints=N)``; ``tu.Auto`` sizes them so) recompute nothing and
-    gave the same gradients as without the flag. So call it for tuning through
+    gave the same gradients as without the flag (to 1e-10 or better). So call it for tuning through
     :mod:`hsvjax.tuning` and for simulations and sweeps; do not combine it with your own
     ``jax.grad`` through ``hj.simulate`` on diffrax's default checkpoints.
 
