@@ -77,15 +77,7 @@ def prefer_compile_speed(environ=None, version=None) -> bool:
     ``environ`` (default ``os.environ``) and ``version`` (jaxlib ``(major, minor)``, default the
     installed one) are for tests.
     """
-    added = _add_flag(FLAG, environ, version)
-    if added is None:
-        warnings.warn(
-            "prefer_compile_speed: JAX's backend has already started, so XLA_FLAGS is not read "
-            "again; call it at program start, before the first computation.",
-            stacklevel=2,
-        )
-        return False
-    return added
+    return _add_flag_or_warn(FLAG, "prefer_compile_speed", environ, version)
 
 
 def prefer_single_thread(environ=None, version=None) -> bool:
@@ -175,15 +167,7 @@ def prefer_native_loops(environ=None, version=None) -> bool:
     one it was measured on (0.10). The main job (``tuning/optimize_gains.py``) calls it. Returns
     whether the flag was added; ``environ`` and ``version`` are for tests.
     """
-    added = _add_flag(SMALL_LOOP_FLAG, environ, version)
-    if added is None:
-        warnings.warn(
-            "prefer_native_loops: JAX's backend has already started, so XLA_FLAGS is not read "
-            "again; call it at program start, before the first computation.",
-            stacklevel=2,
-        )
-        return False
-    return added
+    return _add_flag_or_warn(SMALL_LOOP_FLAG, "prefer_native_loops", environ, version)
 
 
 def native_loops_active(environ=None) -> bool:
@@ -219,6 +203,20 @@ def _add_flag(flag, environ=None, version=None) -> bool | None:
         return None
     environ["XLA_FLAGS"] = (environ.get("XLA_FLAGS", "") + " " + flag).strip()
     return True
+
+
+def _add_flag_or_warn(flag, caller, environ=None, version=None) -> bool:
+    """:func:`_add_flag` for the ``prefer_*`` functions: warns (naming ``caller``) and returns False
+    when JAX's backend has already started."""
+    added = _add_flag(flag, environ, version)
+    if added is None:
+        warnings.warn(
+            f"{caller}: JAX's backend has already started, so XLA_FLAGS is not read again; call "
+            "it at program start, before the first computation.",
+            stacklevel=3,
+        )
+        return False
+    return added
 
 
 def apply_defaults(environ=None, version=None) -> list[str]:
