@@ -5,6 +5,7 @@ import os
 import pathlib
 
 import jax
+import numpy as np
 import pytest
 
 import hsvjax as hj
@@ -117,8 +118,14 @@ small = 'xla_cpu_small_call="true"'
 print(int(small in text(5_000)), int(small in text(8_000_000)))
 veh = hj.presets.three_mode()
 sc = hj.scenarios.get("fpa_step", veh).with_duration(1.0, n_save=11)
-res = hj.simulate(veh, hj.controllers.Hierarchical.new(veh), sc)
+ctrl = hj.controllers.Hierarchical.new(veh)
+res = hj.simulate(veh, ctrl, sc)
 print(repr(float(res.x.gamma[-1])), int(res.num_steps))
+from hsvjax import tuning as tu
+space = tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE)
+problem = tu.Problem(space, ctrl, tu.Nominal(tu.SimulationCost(sc), veh))
+value, grad = tu.value_and_grad(problem, gradient=tu.Forward())
+print(repr(float(value)), *[repr(float(grad[k])) for k in ("K1", "K2", "K3", "K4")])
 """
 
 
@@ -126,7 +133,8 @@ print(repr(float(res.x.gamma[-1])), int(res.num_steps))
 def test_native_loops_reach_xla_and_simulate_the_same():
     # in child processes (XLA reads its flags once): with the flag a loop touching about 10 kB
     # compiles to one native function and one touching about 16 MB does not; without it
-    # neither does; and a short simulation ends at the same gamma to rounding, in as many steps
+    # neither does; a short simulation ends at the same gamma to rounding, in as many steps; and
+    # a forward-mode tuning gradient (what the main job runs under native loops) is the same
     import subprocess
     import sys
 
@@ -146,6 +154,9 @@ def test_native_loops_reach_xla_and_simulate_the_same():
     g1, g0 = float(out["1"][2]), float(out["0"][2])
     assert abs(g1 - g0) <= 1e-9 * abs(g0) and abs(g0) > 1e-4
     assert out["1"][3] == out["0"][3]
+    v1, v0 = np.array(out["1"][4:], dtype=float), np.array(out["0"][4:], dtype=float)
+    assert np.all(np.isfinite(v0)) and np.any(np.abs(v0[1:]) > 1e-6)
+    np.testing.assert_allclose(v1, v0, rtol=1e-8, atol=1e-12)
 
 
 def test_single_thread_sets_the_pool_size_where_measured():
