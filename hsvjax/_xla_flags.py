@@ -22,9 +22,8 @@ SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 # vehicles, a forward-mode gradient with a few tangents), and leaves large vmapped batches to the
 # runtime, whose kernels vectorise them better (see prefer_native_loops).
 SMALL_LOOP_BYTES = 1_000_000
-SMALL_LOOP_FLAG = (
-    f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
-)
+SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+SMALL_LOOP_FLAG = f"--xla_backend_extra_options={SMALL_LOOP_OPTION}={SMALL_LOOP_BYTES}"
 # XLA's CPU client sizes its thread pools from these environment variables, in this order (else
 # from the core count), when the backend starts; NPROC is the older name.
 THREADS_ENV = "PJRT_NPROC"
@@ -174,7 +173,7 @@ def native_loops_active(environ=None) -> bool:
     """Whether ``XLA_FLAGS`` raises XLA's small-loop threshold (as :func:`prefer_native_loops`
     does), read from the environment of this process."""
     environ = os.environ if environ is None else environ
-    return "xla_cpu_small_while_loop_byte_threshold" in environ.get("XLA_FLAGS", "")
+    return SMALL_LOOP_OPTION in environ.get("XLA_FLAGS", "")
 
 
 def pool_size(environ=None) -> int | None:

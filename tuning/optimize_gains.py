@@ -233,8 +233,8 @@ def main(argv=None):
         "--gradient",
         default="auto",
         choices=("auto", "forward", "reverse"),
-        help="auto (forward mode for up to 16 free parameters, else reverse) | forward | reverse "
-        "(checkpointed, checkpoints sized to the run)",
+        help="auto (forward mode for up to 4 free parameters, 16 with --no-native-loops, else "
+        "reverse) | forward | reverse (checkpointed, checkpoints sized to the run)",
     )
     p.add_argument(
         "--method",
