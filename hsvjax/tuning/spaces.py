@@ -44,6 +44,16 @@ def _forward(z, lo, hi):
     return z
 
 
+def _check_names(given, valid, what: str, where: str) -> None:
+    """ValueError for names in ``given`` that are not in ``valid`` (a misspelled gain or bound
+    name would otherwise be ignored: that gain left unbounded, or at its old value)."""
+    unknown = [k for k in given if k not in valid]
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown {what} name(s) {unknown}; the gains of this space are {list(valid)}."
+        )
+
+
 def _inverse(g, lo, hi):
     """Bounded gain -> unconstrained z (gains on a bound are moved 1e-9 of the range inside)."""
     g = jnp.asarray(g, dtype=float)
@@ -65,12 +75,14 @@ class GainSpace(eqx.Module):
     Arguments:
         initial: ``{name: value}`` starting gains (scalars or arrays).
         bounds: ``{name: (lo, hi)}``; ``math.inf``/``-math.inf`` for an open side; missing names are
-            unbounded.
+            unbounded; a name that is not a gain of ``initial`` is refused.
         apply: ``apply(ctrl, gains_dict) -> ctrl`` (pure; traced under jit/vmap/grad).
         free: names the optimiser may move (default all); the others stay at ``initial``.
 
-    Raises ``ValueError`` for free names not in the space, bounds out of order, or initial gains
-    outside their bounds.
+    Raises ``ValueError`` for free or bound names not in the space, bounds out of order or not two
+    numbers, or initial gains outside their bounds. Methods that take gains by name
+    (:meth:`with_gains`, :meth:`with_initial`, :meth:`params`, :meth:`sample`'s ``ranges``) refuse
+    names that are not gains of the space.
     """
 
     initial: dict
@@ -80,19 +92,18 @@ class GainSpace(eqx.Module):
     free: tuple = eqx.field(static=True)
 
     def __init__(self, initial: dict, bounds: dict, apply: Callable, free=None):
-        self.names = tuple(initial)
-        self.initial = {k: jnp.asarray(v, dtype=float) for k, v in initial.items()}
-        self.bound_pairs = tuple(
-            (
-                k,
-                (
-                    float(bounds.get(k, (-math.inf, math.inf))[0]),
-                    float(bounds.get(k, (-math.inf, math.inf))[1]),
-                ),
+        if not isinstance(initial, dict) or not isinstance(bounds, dict):
+            raise TypeError(
+                "GainSpace(initial, bounds, apply): initial and bounds must be dicts keyed by gain "
+                f"name, got {type(initial).__name__} and {type(bounds).__name__}."
             )
-            for k in self.names
-        )
+        self.names = tuple(initial)
+        _check_names(bounds, self.names, "bound", "GainSpace")
+        self.initial = {k: jnp.asarray(v, dtype=float) for k, v in initial.items()}
+        self.bound_pairs = tuple((k, _bound_pair(k, bounds.get(k))) for k in self.names)
         self.apply_fn = apply
+        if isinstance(free, str):
+            free = (free,)
         self.free = self.names if free is None else tuple(free)
         unknown = [k for k in self.free if k not in self.names]
         if unknown:
@@ -112,6 +123,9 @@ class GainSpace(eqx.Module):
                     "change the initial gains or widen the bounds."
                 )
 
+    def _check(self, gains, what="gain", where="GainSpace"):
+        _check_names(gains, self.names, what, where)
+
     @property
     def bounds(self) -> dict:
         """``{name: (lo, hi)}``."""
@@ -123,12 +137,15 @@ class GainSpace(eqx.Module):
 
     def with_initial(self, gains: dict) -> GainSpace:
         """The same space starting from other gains (a subset may be given)."""
+        self._check(gains, where="GainSpace.with_initial")
         init = dict(self.initial)
         init.update({k: jnp.asarray(v, dtype=float) for k, v in gains.items()})
         return GainSpace(init, self.bounds, self.apply_fn, self.free)
 
     def params(self, gains: dict | None = None) -> dict:
         """Unconstrained parameters of the free gains (of ``gains``, default the initial ones)."""
+        if gains is not None:
+            self._check(gains, where="GainSpace.params")
         g = self.initial if gains is None else {**self.initial, **gains}
         return {k: _inverse(g[k], *self.bounds[k]) for k in self.free}
 
@@ -144,6 +161,7 @@ class GainSpace(eqx.Module):
 
     def with_gains(self, ctrl, gains: dict):
         """``ctrl`` with explicit gains (all of them, or just some; the rest initial)."""
+        self._check(gains, where="GainSpace.with_gains")
         return self.apply_fn(
             ctrl, {**self.initial, **{k: jnp.asarray(v, dtype=float) for k, v in gains.items()}}
         )
@@ -152,6 +170,7 @@ class GainSpace(eqx.Module):
         """``n`` gain sets, each free gain uniform in ``ranges[name]`` (default its bounds, which must
         then be finite); returns ``{name: array (n, *shape)}`` of the free gains."""
         ranges = {} if ranges is None else ranges
+        self._check(ranges, "range", "GainSpace.sample")
         out = {}
         for i, k in enumerate(self.free):
             lo, hi = ranges.get(k, self.bounds[k])
@@ -168,6 +187,22 @@ class GainSpace(eqx.Module):
         return {k: np.asarray(v).tolist() for k, v in gains.items()}
 
 
+def _bound_pair(name, pair) -> tuple[float, float]:
+    """``(lo, hi)`` as floats (default unbounded); a ValueError for anything but two numbers."""
+    if pair is None:
+        return (-math.inf, math.inf)
+    if isinstance(pair, (str, bytes)) or not hasattr(pair, "__len__") or len(pair) != 2:
+        raise ValueError(f"gain {name!r}: bounds must be a pair (lo, hi), got {pair!r}.")
+    if any(isinstance(b, (bool, str, bytes)) for b in pair):
+        raise ValueError(f"gain {name!r}: bounds must be numbers (lo, hi), got {pair!r}.")
+    lo, hi = float(pair[0]), float(pair[1])
+    if math.isnan(lo) or math.isnan(hi):
+        raise ValueError(
+            f"gain {name!r}: a bound is NaN ({pair!r}); use ±math.inf for an open side."
+        )
+    return lo, hi
+
+
 HIERARCHICAL_RANGES = dict(K1=(0.0, 0.05), K2=(0.0, 0.5), K3=(0.0, 4.0), K4=(0.0, 10.0))
 """The thesis' Table 4.2 search ranges of the hierarchical gains (docs/references.md)."""
 
@@ -177,8 +212,11 @@ HIERARCHICAL_WIDE = dict(K1=(0.0, 0.5), K2=(0.0, 5.0), K3=(0.0, 10.0), K4=(0.0, 
 
 def hierarchical_space(ctrl, *, bounds: dict | None = None, free=None) -> GainSpace:
     """K1..K4 of a :class:`hsvjax.controllers.Hierarchical` controller, bounded (default
-    :data:`HIERARCHICAL_RANGES`)."""
+    :data:`HIERARCHICAL_RANGES`; gains missing from ``bounds`` keep those). A name other than
+    K1..K4 in ``bounds`` raises ``ValueError``."""
     bounds = HIERARCHICAL_RANGES if bounds is None else bounds
+    _check_names(bounds, ("K1", "K2", "K3", "K4"), "bound", "hierarchical_space")
+    bounds = {**HIERARCHICAL_RANGES, **bounds}
     g = ctrl.gains
     initial = dict(K1=g.K1, K2=g.K2, K3=g.K3, K4=g.K4)
     initial = {k: jnp.clip(v, bounds[k][0], bounds[k][1]) for k, v in initial.items()}
@@ -244,6 +282,8 @@ def rise_space(ctrl, *, bounds: dict | None = None, free=None) -> GainSpace:
     :data:`RISE_BOUNDS`). Use it with :class:`hsvjax.controllers.SmoothRISE`: the sgn of
     :class:`hsvjax.controllers.RISE` has no useful derivative. The design (reference model, B0) is
     kept; only the gains move."""
+    if bounds is not None:
+        _check_names(bounds, tuple(RISE_BOUNDS), "bound", "rise_space")
     bounds = RISE_BOUNDS if bounds is None else {**RISE_BOUNDS, **bounds}
     g = ctrl.gains
     init = dict(alpha=g.alpha, k_s=g.k_s, k_u=g.k_u, k_beta=g.k_beta, k_gamma=g.k_gamma)
