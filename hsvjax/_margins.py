@@ -7,7 +7,8 @@ axes on the matrices, e.g. an ensemble of vehicles: one vmapped call).
 
 * :func:`stability_margins` (SISO) — gain margin (the crossing of the negative real axis whose
   gain margin is nearest 1 in log, as python-control), phase margin (deg; the gain crossover
-  with the smallest ``|PM|``), delay margin (s; the smallest delay that brings a gain crossover to
+  with the smallest ``|PM|``; phase crossings include the ends of the Nyquist plot, ``w = 0``
+  where ``L(0)`` is finite and negative and ``w = inf`` where ``D < 0``), delay margin (s; the smallest delay that brings a gain crossover to
   -180 deg) and the stability margin ``min |1 + L|``. Crossings are bracketed on the grid and
   refined by bisection on the exact response; derivatives come from one implicit-function (Newton)
   step at the refined frequency, so they are exact where the crossing is simple.
@@ -61,7 +62,8 @@ class Margins(eqx.Module):
     (``inf`` when the loop never crosses the negative real axis), ``phase_margin`` deg (``inf``
     without a gain crossover), ``delay_margin`` s, ``stability_margin`` ``min |1 + L|`` over the interior local minima on
     the grid (``inf`` when ``|1 + L|`` has none, as python-control); ``w_pc``,
-    ``w_gc``, ``w_ms`` the frequencies (rad/s; NaN where there is no crossing)."""
+    ``w_gc``, ``w_ms`` the frequencies (rad/s; NaN where there is no crossing; ``w_pc`` is 0 or
+    ``inf`` for a crossing at an end of the Nyquist plot)."""
 
     gain_margin: jax.Array
     phase_margin: jax.Array
@@ -182,6 +184,39 @@ def _golden(f, lo, hi, n=60):
     return jax.lax.stop_gradient(jnp.exp(0.5 * (a + b)))
 
 
+def _end_crossings(A, B, C, D, sx, L, Ls):
+    """Phase crossings at the ends of the Nyquist plot: ``(w, L(w), valid)`` for ``w = 0`` (valid
+    where ``L(0) = D - C A^-1 B`` is finite, real and negative: ``A`` has no pole at the origin)
+    and ``w = inf`` (valid where ``D < 0``). python-control's ``stability_margins`` counts the
+    first (its crossings are the real roots ``w >= 0`` of ``Im L(jw)``), not the second."""
+    n = A.shape[-1]
+    if n:
+        # a pole at (numerically) the origin: L(0) is infinite, not a crossing
+        sv = _linalg.svdvals(A * (sx[None, :] / sx[:, None]))
+        regular = sv[-1] > 1e-12 * sv[0]
+    else:  # a static gain
+        regular = jnp.asarray(True)
+    L0s = Ls(0.0)
+    ok0 = (
+        regular
+        & jnp.isfinite(L0s)
+        & (jnp.real(L0s) < 0)
+        & (jnp.abs(jnp.imag(L0s)) <= 1e-12 * jnp.abs(L0s))
+    )
+    # evaluated at 0 only where that is safe: no infinite derivative leaks into the gradients
+    L0 = L(jnp.where(jax.lax.stop_gradient(ok0), 0.0, 1.0))
+    # (1 stands in where invalid: a zero D would give 1/|D| an infinite derivative, and its zero
+    # cotangent would turn into NaN gradients)
+    L0 = jnp.where(ok0, L0, 1.0 + 0j)
+    d = D[0, 0].astype(complex)
+    ok_inf = jnp.isfinite(d) & (jnp.real(d) < 0)
+    return (
+        jnp.array([0.0, jnp.inf]),
+        jnp.stack([L0, jnp.where(ok_inf, d, 1.0 + 0j)]),
+        jnp.stack([ok0, ok_inf]),
+    )
+
+
 def _margins_core(A, B, C, D, sx, omega):
     L = _siso_fn(A, B, C, D, sx)
     sg = jax.lax.stop_gradient
@@ -195,6 +230,12 @@ def _margins_core(A, B, C, D, sx, omega):
     ok_pc = (
         ok_pc & (jnp.real(L_pc) <= 0) & (jnp.abs(jnp.imag(L_pc)) <= 1e-6 * jnp.abs(L_pc) + 1e-300)
     )
+    # the ends of the Nyquist plot: L(0) and L(inf) = D are real, so a negative one is a phase
+    # crossing that no grid bracket shows (e.g. an open-loop unstable loop without an integrator)
+    w_end, L_end, ok_end = _end_crossings(A, B, C, D, sx, L, Ls)
+    w_pc = jnp.concatenate([w_pc, w_end])
+    L_pc = jnp.concatenate([L_pc, L_end])
+    ok_pc = jnp.concatenate([ok_pc, ok_end]) & (jnp.abs(L_pc) > 0)
     gm_all = 1.0 / jnp.abs(L_pc)
     score = jnp.where(ok_pc, jnp.abs(jnp.log(gm_all)), jnp.inf)
     k = jnp.argmin(score)
@@ -261,7 +302,12 @@ def stability_margins(L, omega=None) -> Margins:
             matrices — pass ``omega`` under jit/vmap/grad).
 
     Returns :class:`Margins`. The selection rules are python-control's ``stability_margins``;
-    the delay margin is meaningful for a stable closed loop. Raises ``ValueError`` for a MIMO loop.
+    the delay margin is meaningful for a stable closed loop. Besides the crossings bracketed on
+    the grid, ``w = 0`` is a phase crossing where ``L(0)`` is finite, real and negative (as
+    python-control: e.g. an open-loop unstable loop without an integrator, ``w_pc = 0``), and
+    ``w = inf`` where the feedthrough ``D`` is negative (``gain_margin = 1 / |D|``: at that gain
+    ``1 + k D = 0`` and a closed-loop pole leaves through infinity; python-control looks at finite
+    frequencies only). Raises ``ValueError`` for a MIMO loop.
     """
     A, B, C, D = _as_linear(L, "stability_margins")
     _check_siso(A, B, C, "stability_margins")

@@ -104,9 +104,16 @@ def _inputs(data, ts, output, relative):
     return ts, y
 
 
-def _step_info_core(T, y, yfinal, thr, lo, hi):
+def _steady_state(y, yfinal):
+    """The steady-state value of each response: the last sample when ``yfinal`` is None, else
+    ``yfinal`` as given (a NaN one stays NaN: no metric can be computed from it)."""
+    if yfinal is None:
+        return y[..., -1]
+    return jnp.broadcast_to(jnp.asarray(yfinal, dtype=float), y.shape[:-1])
+
+
+def _step_info_core(T, y, inf, thr, lo, hi):
     n = T.shape[0]
-    inf = jnp.where(jnp.isnan(yfinal), y[-1], yfinal)
     sgn = jnp.sign(inf)
     good = jnp.isfinite(inf) & (inf != 0)
     idx = jnp.arange(n)
@@ -159,7 +166,9 @@ def step_info(
             :func:`step_output`) or a response array ``(..., len(ts))``.
         ts: the time vector (s) for an array response.
         output: the Simulation output (default ``gamma``, rad).
-        yfinal: steady-state value (default: the last sample of the response).
+        yfinal: steady-state value (default ``None``: the last sample of the response); a
+            NaN or infinite ``yfinal`` is taken as given, so every metric is NaN (``Peak`` and
+            ``PeakTime`` ``inf``), as python-control.
         SettlingTimeThreshold: the settling band, relative to ``yfinal``.
         RiseTimeLimits: the rise-time levels, relative to ``yfinal``.
         relative: for a Simulation, subtract the initial (trim) value first.
@@ -173,9 +182,8 @@ def step_info(
         raise ValueError(
             f"step_info: RiseTimeLimits must satisfy 0 <= low < high, got {RiseTimeLimits}."
         )
-    yf = jnp.nan if yfinal is None else jnp.asarray(yfinal, dtype=float)
+    yf = _steady_state(y, yfinal)
     f = lambda yy, yff: _step_info_core(ts, yy, yff, SettlingTimeThreshold, lo, hi)
-    yf = jnp.broadcast_to(yf, y.shape[:-1])
     for _ in range(y.ndim - 1):
         f = jax.vmap(f)
     return f(y, yf)
@@ -185,8 +193,7 @@ def _trapezoid(ts, a):
     return jnp.sum(0.5 * (a[1:] + a[:-1]) * jnp.diff(ts))
 
 
-def _smooth_core(T, y, yfinal, thr, lo, hi, width):
-    inf = jnp.where(jnp.isnan(yfinal), y[-1], yfinal)
+def _smooth_core(T, y, inf, thr, lo, hi, width):
     r = y / inf
     w = width
     # time before the first crossing of each level = time the running maximum stays below it
@@ -227,7 +234,7 @@ def smooth_step_info(
     relative: bool = True,
 ) -> SmoothStepInfo:
     """Differentiable surrogates of :func:`step_info` (same inputs), on the response normalised
-    by ``yfinal`` (default the last sample):
+    by ``yfinal`` (default ``None``: the last sample; a NaN ``yfinal`` gives NaN surrogates):
 
     * rise time: ``int sigmoid((0.9 - m) / width) dt - int sigmoid((0.1 - m) / width) dt`` with
       ``m`` a smooth running maximum of ``r`` (the time before the first crossing of each level);
@@ -241,9 +248,8 @@ def smooth_step_info(
     Returns a :class:`SmoothStepInfo`."""
     ts, y = _inputs(data, ts, output, relative)
     lo, hi = (float(v) for v in RiseTimeLimits)
-    yf = jnp.nan if yfinal is None else jnp.asarray(yfinal, dtype=float)
+    yf = _steady_state(y, yfinal)
     f = lambda yy, yff: _smooth_core(ts, yy, yff, SettlingTimeThreshold, lo, hi, width)
-    yf = jnp.broadcast_to(yf, y.shape[:-1])
     for _ in range(y.ndim - 1):
         f = jax.vmap(f)
     return f(y, yf)

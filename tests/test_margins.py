@@ -1,6 +1,7 @@
 """Classical and disk margins, modal damping: against python-control and finite differences."""
 
 import control
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,6 +47,92 @@ def test_stability_margins_match_python_control(name):
     Lw = complex(Lc(1j * float(m.w_gc)))
     rotated = np.angle(Lw * np.exp(-1j * float(m.w_gc) * float(m.delay_margin)), deg=True)
     np.testing.assert_allclose(abs(abs(rotated) - 180.0), 0.0, atol=1e-6)
+
+
+# Torture loops (issue 31): open-loop unstable loops whose phase crossing is at w = 0 (L(0) real
+# and negative, no integrator), type 0-3 loops, loops with several phase or gain crossings.
+TORTURE = {
+    "unstable_first_order": 3 / (s - 1),
+    "unstable_lead": 2 * (s + 3) / ((s - 1) * (s + 2)),
+    "unstable_flexible": 3 * (s + 1) / ((s - 1) * (s**2 + 0.4 * s + 4)),
+    "unstable_two_poles": 10 * (s + 2) ** 2 / ((s - 1) * (s - 0.5) * (s + 8)),
+    "type0_cubic": 10 / (s + 1) ** 3,
+    "type0_nonminimum_phase": 0.01 * (10 - s) / ((2 + s) * (1 + s)),
+    "type0_lag_resonances": 8.75
+    * (4 * s**2 + 0.4 * s + 1)
+    / ((100 * s + 1) * (s**2 + 0.22 * s + 1) * (s**2 / 100 + 0.008 * s + 1)),
+    "type1": 200 / (s * (s + 1) * (s + 20)),
+    "type2_no_phase_crossing": 4 * (s + 0.5) / (s**2 * (s + 5)),
+    "type2_phase_crossing": 10 * (s + 0.5) / (s**2 * (s + 2) * (s + 10)),
+    "type3_conditionally_stable": 2 * (s + 0.2) ** 3 / (s**3 * (s + 5) * (s + 10)),
+    "three_phase_crossings": 100 * (s + 1) ** 2 / ((s + 0.1) ** 3 * (s + 10) ** 2),
+    "two_phase_two_gain_crossings": 5
+    * (s**2 + 0.4 * s + 1)
+    / (s * (s**2 + 0.04 * s + 0.16) * (s + 2)),
+}
+W_TORTURE = np.logspace(-3, 3, 4000)
+
+
+def _n_unstable(Lc, k):
+    """Closed-loop poles of ``u = -k y`` around the loop ``Lc`` in the right half-plane."""
+    A, B, C, D = (np.asarray(M) for M in control.ssdata(control.ss(Lc)))
+    Acl = A - k * B @ C / (1.0 + k * D[0, 0])
+    return int(np.sum(np.linalg.eigvals(Acl).real > 0))
+
+
+@pytest.mark.parametrize("name", sorted(TORTURE))
+def test_torture_margins_match_python_control(name):
+    Lc = TORTURE[name]
+    m = hj.stability_margins(_lin(Lc), W_TORTURE)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(Lc)
+    for got, want, what in [
+        (m.gain_margin, gm, "gain_margin"),
+        (m.phase_margin, pm, "phase_margin"),
+        (m.stability_margin, sm, "stability_margin"),
+        (m.w_pc, wpc, "w_pc"),
+        (m.w_gc, wgc, "w_gc"),
+    ]:
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12, err_msg=what)
+    np.testing.assert_allclose(m.w_ms, wms, rtol=1e-4, err_msg="w_ms")
+    if np.isfinite(gm):
+        # independent of python-control: the gain margin is where closed-loop poles cross
+        g = float(m.gain_margin)
+        assert _n_unstable(Lc, g * (1 - 1e-4)) != _n_unstable(Lc, g * (1 + 1e-4))
+
+
+def _scaled(lin, k):
+    """``lin`` with its loop gain multiplied by ``k``."""
+    return eqx.tree_at(lambda x: (x.C, x.D), lin, (k * lin.C, k * lin.D))
+
+
+def test_gain_margin_at_zero_frequency_under_jit_vmap_and_grad():
+    """The w = 0 crossing of an open-loop unstable loop: found for each member of a batch, under
+    jit, with the exact derivative of 1 / |L(0)| = (s - 1)(s + 2) / (6 k (s + 3)) at s = 0."""
+    ks = jnp.array([0.5, 1.0, 2.0])
+    base = _lin(2 * (s + 3) / ((s - 1) * (s + 2)))
+    batch = jax.vmap(lambda k: _scaled(base, k))(ks)
+    m = jax.jit(hj.stability_margins)(batch, jnp.asarray(W_TORTURE))
+    np.testing.assert_allclose(m.gain_margin, 1.0 / (3.0 * ks), rtol=1e-12)
+    np.testing.assert_array_equal(m.w_pc, 0.0)
+    g = jax.grad(lambda k: hj.stability_margins(_scaled(base, k), W_TORTURE).gain_margin)
+    np.testing.assert_allclose(g(2.0), -1.0 / (3.0 * 2.0**2), rtol=1e-9)
+
+
+def test_gain_margin_at_infinite_frequency_with_negative_feedthrough():
+    """L = -0.5 (s + 0.5) / (s + 1): the Nyquist plot runs from L(0) = -0.25 to L(inf) = D = -0.5,
+    both on the negative real axis. The gain 2 = 1 / |D| makes 1 + k D = 0 (the closed-loop pole
+    leaves through infinity), so the gain margin is 2 at w = inf; python-control only looks at
+    finite frequencies and reports 4 (at w = 0)."""
+    Lc = -0.5 * (s + 0.5) / (s + 1)
+    m = hj.stability_margins(_lin(Lc), W_TORTURE)
+    assert float(m.gain_margin) == pytest.approx(2.0, rel=1e-12) and np.isinf(m.w_pc)
+    assert _n_unstable(Lc, 2.0 * (1 - 1e-4)) == 0 and _n_unstable(Lc, 2.0 * (1 + 1e-4)) == 1
+    assert control.stability_margins(Lc)[0] == pytest.approx(4.0)
+    # a positive feedthrough is no crossing; a static negative gain -0.5 has the gain margin 2
+    m = hj.stability_margins(_lin(0.5 * (s + 2) / (s + 1)), W_TORTURE)
+    assert np.isinf(m.gain_margin) and np.isnan(m.w_pc)
+    static = _lin(control.ss([], [], [], [[-0.5]]))
+    assert float(hj.stability_margins(static, W_TORTURE).gain_margin) == pytest.approx(2.0)
 
 
 @pytest.mark.parametrize("skew", [0.0, 1.0, -1.0, 0.5])

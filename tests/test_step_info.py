@@ -48,6 +48,30 @@ def test_step_info_options_and_batch():
     np.testing.assert_allclose(jitted, control.step_info(y, T)["SettlingTime"])
 
 
+def test_step_info_nan_yfinal_is_taken_as_given():
+    """A NaN ``yfinal`` is a steady-state value that is not finite, not "not given": every metric
+    is NaN (Peak and PeakTime inf), as python-control, for one response, a batch and under jit;
+    ``yfinal=None`` still means the last sample (a response ending in NaN: NaN metrics too)."""
+    _, y = control.step_response(SYSTEMS["underdamped"], T)
+    ref = control.step_info(y, T, yfinal=np.nan)
+    for got in (
+        hj.step_info(y, T, yfinal=np.nan),
+        jax.jit(lambda y, yf: hj.step_info(y, T, yfinal=yf))(y, np.nan),
+    ):
+        for k, v in ref.items():
+            np.testing.assert_array_equal(got.as_dict()[k], v, err_msg=k)
+    batch = hj.step_info(np.stack([y, y]), T, yfinal=np.array([np.nan, 1.0]))
+    assert np.isnan(batch.Overshoot[0]) and np.isnan(batch.SettlingTime[0])
+    np.testing.assert_allclose(
+        batch.Overshoot[1], control.step_info(y, T, yfinal=1.0)["Overshoot"], rtol=1e-12
+    )
+    assert np.isfinite(hj.step_info(y, T).Overshoot)  # None: the last sample
+    assert np.isnan(hj.step_info(np.append(y[:-1], np.nan), T).Overshoot)
+    sm = hj.smooth_step_info(y, T, yfinal=np.nan)
+    assert all(np.isnan(getattr(sm, k)) for k in ("rise_time", "overshoot", "peak"))
+    assert np.isfinite(hj.smooth_step_info(y, T).overshoot)
+
+
 def _fake_simulation(y):
     """A Simulation-like object whose gamma = theta - alpha follows ``y`` from a trim of 0.01."""
     n = len(T)
