@@ -9,16 +9,30 @@ criterion), robustly over a Monte Carlo ensemble of perturbed vehicles.
     python3 tuning/optimize_gains.py --controller original --objective lyapunov --steps 100 --starts 50
 
 Prints progress and the before/after cost, and writes to ``--out`` (default ``out/tuning``):
-``gains.json`` (before and after), ``history.csv`` (cost, gradient norm, gains, wall time per
-iteration), ``convergence.png`` and ``before_after.png`` (time histories of the scenario on the
-nominal vehicle with hard saturation, before and after).
+``gains.json`` (the tuned gains), ``report.json`` (before and after), ``history.csv`` (cost,
+gradient norm, gains, wall time per iteration), ``convergence.png`` and ``before_after.png`` (time
+histories of the scenario on the nominal vehicle with hard saturation, before and after).
+
+The folder is created and locked before tuning (a second job on the same ``--out`` is refused; an
+unwritable one fails at once). The files are written as one set: each to a temporary file, renamed
+into place together, then ``done.json`` (``"status": "complete"``, or ``"interrupted"``) lists
+them; a folder without ``done.json`` holds no finished set. ``checkpoint.npz`` holds the tuner's
+state after every iteration (``--resume`` goes on from it). Ctrl-C during tuning stops it and
+writes the best gains so far as a set marked ``interrupted`` (exit status 130).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import datetime
+import errno
+import fcntl
 import json
+import math
 import os
+import shutil
+import signal
 import sys
 import time
 
@@ -62,15 +76,14 @@ def build(args, veh):
         space = tu.GainSpace(
             ctrl.tunable_gains(), OUTPUT_FEEDBACK_GAIN_BOUNDS, output_feedback_gains
         )
-    else:
-        raise SystemExit(
-            f"unknown controller {args.controller!r}; choose new, original, feedback_linearization, "
-            "backstepping or output_feedback."
-        )
-    if args.duration:
+    else:  # parse_args() refuses other names
+        raise AssertionError(args.controller)
+    if args.duration is not None:
         scenario = scenario.with_duration(
             args.duration,
-            n_save=int(round(args.duration / scenario.duration * (scenario.n_save - 1))) + 1,
+            n_save=max(
+                2, int(round(args.duration / scenario.duration * (scenario.n_save - 1))) + 1
+            ),
         )
     return ctrl, space, scenario
 
@@ -78,10 +91,6 @@ def build(args, veh):
 def objective(args, veh, scenario, key):
     """(training objective, held-out objective or None)."""
     if args.objective == "lyapunov":
-        if args.controller == "feedback_linearization":
-            raise SystemExit(
-                "the Lyapunov criterion is the hierarchical laws', for --controller new/original."
-            )
         grid = tu.condition_grid(veh, n=3)
         return tu.LyapunovObjective(veh, grid), None
     cost = tu.SimulationCost(scenario)
@@ -199,13 +208,59 @@ def plot_convergence(result, path, n_starts=0):
     plt.close(fig)
 
 
-def main(argv=None):
+CONTROLLERS = ("new", "original", "feedback_linearization", "c1", "backstepping", "output_feedback")
+OBJECTIVES = ("mean", "cvar", "nominal", "lyapunov")
+#: the files of one finished set (before_after.png only with a simulation objective)
+SET_FILES = (
+    "gains.json",
+    "history.csv",
+    "report.json",
+    "convergence.png",
+    "before_after.png",
+)
+MARKER = "done.json"
+CHECKPOINT = "checkpoint.npz"
+
+
+def _integer(minimum):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{v} must be at least {minimum}")
+        return v
+
+    return parse
+
+
+def _number(lo, hi, lo_open=True, hi_open=True):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        low = v <= lo if lo_open else v < lo
+        high = v >= hi if hi_open else v > hi
+        if not math.isfinite(v) or low or high:
+            rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number in {rng}")
+        return v
+
+    return parse
+
+
+def parse_args(argv=None):
+    """The command line, every flag checked (argparse's one-line error and exit status 2)."""
     p = argparse.ArgumentParser(
+        prog="optimize_gains.py",
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
         "--controller",
         default="new",
+        choices=CONTROLLERS,
         help="new | original (the thesis' hierarchical laws) | feedback_linearization (Parker et al."
         " 2007; c1 is accepted too) | backstepping (Sun et al.'s adaptive backstepping, altitude_profile)"
         " | output_feedback (Hou et al. 2015's output-feedback DSC, climb_output_feedback)",
@@ -213,21 +268,49 @@ def main(argv=None):
     p.add_argument(
         "--scenario",
         default=None,
-        help="fpa_step (default for new/original) | parker_climb (feedback_linearization)",
+        choices=hj.scenarios.NAMES,
+        help="default: fpa_step for new/original, parker_climb for feedback_linearization, "
+        "altitude_profile for backstepping, climb_output_feedback for output_feedback",
     )
-    p.add_argument("--duration", type=float, default=None, help="shorten/lengthen the scenario (s)")
-    p.add_argument("--objective", default="mean", help="mean | cvar | nominal | lyapunov")
-    p.add_argument("--ensemble", type=int, default=3, help="number of perturbed training vehicles")
+    p.add_argument(
+        "--duration",
+        type=_number(0.0, math.inf),
+        default=None,
+        help="shorten/lengthen the scenario (s, > 0)",
+    )
+    p.add_argument("--objective", default="mean", choices=OBJECTIVES)
+    p.add_argument(
+        "--ensemble",
+        type=_integer(1),
+        default=None,
+        help="number of perturbed training vehicles (default 3; mean and cvar only)",
+    )
     p.add_argument(
         "--rel",
-        type=float,
-        default=0.05,
-        help="perturbation (fraction) of m, Iyy, CM_alpha, CL_alpha, CL_de, CD_0",
+        type=_number(0.0, 1.0, lo_open=False),
+        default=None,
+        help="perturbation (fraction, default 0.05) of m, Iyy, CM_alpha, CL_alpha, CL_de, CD_0",
     )
-    p.add_argument("--beta", type=float, default=0.75, help="CVaR level")
-    p.add_argument("--steps", type=int, default=60, help="optimiser iterations (the budget)")
     p.add_argument(
-        "--starts", type=int, default=0, help="random starting samples before the gradient steps"
+        "--beta",
+        type=_number(0.0, 1.0, lo_open=False),
+        default=None,
+        help="CVaR level in [0, 1) (default 0.75; cvar only)",
+    )
+    p.add_argument(
+        "--steps", type=_integer(1), default=60, help="optimiser iterations (the budget)"
+    )
+    p.add_argument(
+        "--patience",
+        type=_integer(1),
+        default=15,
+        help="stop after this many iterations without improvement",
+    )
+    p.add_argument(
+        "--starts",
+        type=_integer(0),
+        default=0,
+        help="random starting samples before the gradient steps",
     )
     p.add_argument(
         "--gradient",
@@ -243,10 +326,18 @@ def main(argv=None):
         help="adam (optax.adam on clipped gradients) | lbfgs (optax.lbfgs)",
     )
     p.add_argument(
-        "--lr", type=float, default=0.15, help="Adam learning rate (unconstrained parameters)"
+        "--lr",
+        type=_number(0.0, math.inf),
+        default=0.15,
+        help="Adam learning rate (unconstrained parameters)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_integer(0), default=0)
     p.add_argument("--out", default="out/tuning")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help=f"go on from --out's {CHECKPOINT} (same flags; --steps counts the iterations done)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
         "--xla-default-emitters",
@@ -267,7 +358,140 @@ def main(argv=None):
         "hj.prefer_native_loops(): each small solver loop compiles to one native function)",
     )
     args = p.parse_args(argv)
+    if args.controller == "c1":  # the earlier name
+        args.controller = "feedback_linearization"
+    # flags that would be ignored are refused (a run must be the one asked for)
+    if args.objective == "lyapunov":
+        if args.controller not in ("new", "original"):
+            p.error(
+                "--objective lyapunov: the Lyapunov criterion is the hierarchical laws'; use "
+                "--controller new or original."
+            )
+        for flag in ("scenario", "duration", "ensemble", "rel", "beta"):
+            if getattr(args, flag) is not None:
+                p.error(f"--{flag} does not apply to --objective lyapunov (a grid of conditions).")
+    if args.objective == "nominal":
+        for flag in ("ensemble", "rel", "beta"):
+            if getattr(args, flag) is not None:
+                p.error(f"--{flag} does not apply to --objective nominal (one vehicle).")
+    if args.beta is not None and args.objective != "cvar":
+        p.error("--beta is the CVaR level: it applies to --objective cvar only.")
+    if args.method == "lbfgs" and args.lr != p.get_default("lr"):
+        p.error("--lr is Adam's learning rate; --method lbfgs takes its step by line search.")
+    args.ensemble = 3 if args.ensemble is None else args.ensemble
+    args.rel = 0.05 if args.rel is None else args.rel
+    args.beta = 0.75 if args.beta is None else args.beta
+    return p, args
 
+
+class OutputFolder:
+    """``--out``, created and locked for this job (``fcntl.flock``: released by the kernel when the
+    process ends, so no stale lock is ever left); files go to a staging folder inside it and are
+    renamed into place as one set by :meth:`commit`."""
+
+    def __init__(self, path):
+        self.path = os.path.abspath(path)
+        os.makedirs(self.path, exist_ok=True)
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+        self._fd = os.open(os.path.join(self.path, ".lock"), flags, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = _holder(os.pread(self._fd, 4096, 0))
+            os.close(self._fd)
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise BlockingIOError(
+                    f"--out {path} is being written by another job ({holder}); wait "
+                    "for it to finish or choose another --out."
+                ) from None
+            raise
+        os.ftruncate(self._fd, 0)
+        os.pwrite(
+            self._fd,
+            json.dumps(dict(pid=os.getpid(), host=os.uname().nodename, since=_now())).encode(),
+            0,
+        )
+        # a staging folder left by an earlier job that was killed is ours to remove (we hold the lock)
+        for name in os.listdir(self.path):
+            if name.startswith(".staging-"):
+                shutil.rmtree(os.path.join(self.path, name), ignore_errors=True)
+        self.staging = os.path.join(self.path, f".staging-{os.getpid()}")
+        os.makedirs(self.staging)
+
+    def file(self, name):
+        """Where to write ``name`` before :meth:`commit`."""
+        return os.path.join(self.staging, name)
+
+    def commit(self, status, extra=None):
+        """Rename the staged files into ``--out`` and write the marker last, with SIGINT held
+        back meanwhile (a Ctrl-C then takes effect after the set is whole). Files of an earlier
+        set that this one does not have are removed, so a folder never mixes two runs."""
+        held = []
+        old = signal.signal(signal.SIGINT, lambda *a: held.append(a))
+        try:
+            names = sorted(os.listdir(self.staging))
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(os.path.join(self.path, MARKER))
+            for name in SET_FILES:
+                if name not in names:
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(os.path.join(self.path, name))
+            for name in names:
+                os.replace(os.path.join(self.staging, name), os.path.join(self.path, name))
+            marker = dict(status=status, files=names, written=_now(), **(extra or {}))
+            tmp = os.path.join(self.staging, MARKER)
+            with open(tmp, "w") as f:
+                json.dump(marker, f, indent=2)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, os.path.join(self.path, MARKER))
+            os.rmdir(self.staging)
+        finally:
+            signal.signal(signal.SIGINT, old)
+        if held:
+            raise KeyboardInterrupt
+        return names
+
+    def close(self):
+        shutil.rmtree(self.staging, ignore_errors=True)
+        os.close(self._fd)
+
+
+def _holder(raw: bytes) -> str:
+    try:
+        h = json.loads(raw.decode())
+        return f"process {h['pid']} on {h['host']}, since {h['since']}"
+    except (ValueError, KeyError, TypeError):
+        return "a process that left no details"
+
+
+def _now():
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _write_json(path, data):
+    with open(path, "w") as f:
+        json.dump(data, f, indent=2)
+
+
+def main(argv=None):
+    p, args = parse_args(argv)
+    if args.resume and not os.path.isfile(os.path.join(args.out, CHECKPOINT)):
+        p.error(f"--resume: there is no {CHECKPOINT} in --out {args.out} to go on from.")
+    try:
+        out = OutputFolder(args.out)
+    except BlockingIOError as err:
+        print(f"optimize_gains.py: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:
+        p.error(f"--out {args.out}: cannot write there ({err.strerror or err}).")
+    try:
+        return run(args, out)
+    finally:
+        out.close()
+
+
+def run(args, out):
     if not args.xla_default_emitters and args.ensemble <= 32:
         hj.prefer_compile_speed()  # before the first computation (XLA reads its flags once)
     if not args.xla_threads:
@@ -281,8 +505,6 @@ def main(argv=None):
         )
     )
 
-    if args.controller == "c1":  # the earlier name
-        args.controller = "feedback_linearization"
     key = jax.random.key(args.seed)
     preset = "parker2007" if args.controller == "feedback_linearization" else "three_mode"
     veh = hj.presets.get(preset)
@@ -293,7 +515,9 @@ def main(argv=None):
         f"Tuning {args.controller} on {scenario.name} ({scenario.duration:g} s, {preset}); objective "
         f"{args.objective}"
         + (f" over {args.ensemble} vehicles (±{100 * args.rel:g} %)" if held is not None else "")
-        + f"; free gains {', '.join(space.free)}; {args.method}, {args.steps} steps.",
+        + f"; free gains {', '.join(space.free)}; {args.method}, {args.steps} steps"
+        + (" (resumed)" if args.resume else "")
+        + ".",
         flush=True,
     )
 
@@ -306,22 +530,36 @@ def main(argv=None):
         problem,
         optimizer,
         steps=args.steps,
+        patience=args.patience,
         key=key,
         starts=args.starts,
         progress=not args.no_progress,
         gradient=gradient,
+        checkpoint=os.path.join(out.path, CHECKPOINT),
+        resume=args.resume,
+        interruptible=True,
     )
     wall = time.perf_counter() - t0
+    interrupted = res.stopped == "interrupted"
     before = {k: np.asarray(v) for k, v in space.initial.items()}
-    print(
-        f"\ncost {res.initial_cost:.5g} (starting gains) -> {res.cost:.5g} (tuned) in {len(res.history.cost)} "
-        f"evaluations, {wall:.0f} s (stopped: {res.stopped})"
-    )
+    n_iter = len(res.history.evals)
+    if interrupted:
+        print(
+            f"\ninterrupted after {n_iter} iterations: writing the best gains so far "
+            f"(cost {res.cost:.5g}) to {args.out}",
+            flush=True,
+        )
+    else:
+        print(
+            f"\ncost {res.initial_gains_cost:.5g} (starting gains) -> {res.cost:.5g} (tuned) in "
+            f"{len(res.history.cost)} evaluations, {wall:.0f} s (stopped: {res.stopped})"
+        )
     fmt = lambda g: ", ".join(
         f"{k}={np.array2string(np.asarray(v), precision=4)}" for k, v in g.items()
     )
     print("  before:", fmt(before))
     print("  after: ", fmt(res.gains))
+    finite = lambda x: float(x) if math.isfinite(float(x)) else None
     report = dict(
         controller=args.controller,
         scenario=scenario.name,
@@ -333,12 +571,64 @@ def main(argv=None):
         seed=args.seed,
         method=args.method,
         steps=args.steps,
-        cost_before=res.initial_cost,
-        cost_after=res.cost,
+        starts=args.starts,
+        iterations=n_iter,
+        stopped=res.stopped,
+        interrupted=interrupted,
+        resumed=args.resume,
+        # the cost of gains_before (with --starts the gradient steps may start elsewhere: that
+        # cost is cost_start)
+        cost_before=finite(res.initial_gains_cost),
+        cost_start=finite(res.initial_cost),
+        cost_after=finite(res.cost),
         wall_s=wall,
         gains_before={k: v.tolist() for k, v in before.items()},
         gains_after={k: np.asarray(v).tolist() for k, v in res.gains.items()},
     )
+    sims = None
+    if interrupted:
+        report["skipped"] = "held-out and before/after evaluations (interrupted)"
+    else:
+        try:
+            sims = evaluate_before_after(
+                args, veh, ctrl, space, scenario, obj, held, before, res, report
+            )
+        except KeyboardInterrupt:
+            interrupted = True
+            report.update(
+                interrupted=True,
+                skipped="part of the held-out and before/after evaluations (interrupted)",
+            )
+            print("\ninterrupted during the evaluations: writing what is done", flush=True)
+            sims = None
+    # the set: every file to the staging folder, then renamed into place together
+    res.save(out.staging)
+    _write_json(out.file("report.json"), report)
+    try:
+        if res.history.cost:
+            plot_convergence(res, out.file("convergence.png"), args.starts)
+        if sims is not None:
+            plot_before_after(sims["before"], sims["after"], scenario, out.file("before_after.png"))
+    except KeyboardInterrupt:  # the plots are the set's least part: keep the numbers
+        interrupted = True
+        for name in ("convergence.png", "before_after.png"):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(out.file(name))
+    status = "interrupted" if interrupted else "complete"
+    try:
+        names = out.commit(status, dict(stopped=res.stopped, iterations=n_iter))
+    except KeyboardInterrupt:  # held back while committing: the set is whole
+        names, interrupted = sorted(SET_FILES), True
+    print(f"\nwrote {args.out}/{', '.join(names)} and {MARKER} ({status})")
+    if interrupted:
+        print(f"  interrupted: the best gains so far are in {args.out}/gains.json", flush=True)
+        return 130
+    return 0
+
+
+def evaluate_before_after(args, veh, ctrl, space, scenario, obj, held, before, res, report):
+    """Held-out costs, the Lyapunov criterion or the nominal simulations before and after (the
+    report's numbers); returns the two simulations (None for the Lyapunov objective)."""
     if held is not None:
         hp = tu.Problem(space, ctrl, held)
         hb, ha = tu.evaluate(hp, before), tu.evaluate(hp, res.gains)
@@ -362,35 +652,22 @@ def main(argv=None):
                 f"  criterion {lab}: mean V' = {float(c.mean):.4g}, violations {int(c.violations)} "
                 f"(V'>=0 {int(c.n_vdot)}, |de|>20 deg {int(c.n_delta_e)}, alpha_r>10 deg {int(c.n_alpha_r)})"
             )
-    else:
-        sims = {}
-        for lab, g in (("before", before), ("after", res.gains)):
-            c = space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()})
-            sims[lab] = hj.simulate(veh, c, scenario)  # hard saturation, nominal vehicle
-            n = summary_numbers(sims[lab], scenario)
-            report[f"nominal_{lab}"] = n
-            print(
-                f"  nominal vehicle, hard saturation, {lab}: "
-                + ", ".join(
-                    f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in n.items()
-                )
+        return None
+    sims = {}
+    for lab, g in (("before", before), ("after", res.gains)):
+        c = space.apply_fn(ctrl, {k: jnp.asarray(v) for k, v in g.items()})
+        sims[lab] = hj.simulate(veh, c, scenario)  # hard saturation, nominal vehicle
+        n = summary_numbers(sims[lab], scenario)
+        report[f"nominal_{lab}"] = n
+        print(
+            f"  nominal vehicle, hard saturation, {lab}: "
+            + ", ".join(
+                f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in n.items()
             )
-        if args.controller == "new":
-            print_flight_path_response(veh, scenario, before, res.gains, report)
-    os.makedirs(args.out, exist_ok=True)
-    res.save(args.out)
-    with open(os.path.join(args.out, "report.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    plot_convergence(res, os.path.join(args.out, "convergence.png"), args.starts)
-    if args.objective != "lyapunov":
-        plot_before_after(
-            sims["before"], sims["after"], scenario, os.path.join(args.out, "before_after.png")
         )
-    print(
-        f"\nwrote {args.out}/gains.json, history.csv, report.json, convergence.png"
-        + ("" if args.objective == "lyapunov" else ", before_after.png")
-    )
-    return 0
+    if args.controller == "new":
+        print_flight_path_response(veh, scenario, before, res.gains, report)
+    return sims
 
 
 if __name__ == "__main__":

@@ -71,6 +71,12 @@ class History:
                 )
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def _atomic(path, mode="w", **kw):
     """Open a temporary file beside ``path``; on success it is renamed over ``path`` (a reader sees
@@ -80,6 +86,7 @@ def _atomic(path, mode="w", **kw):
         prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=os.path.dirname(path) or "."
     )
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # as open() would make it, not mkstemp's 0o600
         with os.fdopen(fd, mode, **kw) as f:
             yield f
             f.flush()
