@@ -15,6 +15,7 @@ import numpy as np
 
 from ._vehicle import (
     _EXPECTED,
+    _INFO,
     FIELD_NAMES,
     FIELDS,
     Vehicle,
@@ -36,12 +37,28 @@ def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
     ``{value = ..., tag = "P|W|A", source = "..."}``.
 
     The key ``base`` (a preset name) fills in every field the mapping does not give, so a
-    user file may override only the numbers it knows. Unknown keys raise ``ValueError``.
+    user file may override only the numbers it knows.
+
+    Raises ``ValueError`` naming the field for unknown keys, a ``base`` that is not a preset
+    name, a text/bool/null/table where numbers belong, numbers beyond float64's range, a table
+    entry with keys other than ``value``, ``tag``, ``source`` and ``unit``, a ``unit`` other
+    than the field's, or a ``tag``/``source`` that is not a text; ``TypeError`` when ``data`` is
+    not a mapping.
     """
+    if not isinstance(data, dict):
+        raise TypeError(
+            f"vehicle_from_dict: data must be a dict of field name -> value, got "
+            f"{type(data).__name__}."
+        )
     data = dict(data)
     base_name = data.pop("base", None)
     meta = {k: data.pop(k) for k in ("name", "mode_forces_scale_with_qbar") if k in data}
     entries: dict[str, tuple] = {}
+    if base_name is not None and (not isinstance(base_name, str) or base_name not in PRESET_NAMES):
+        raise ValueError(
+            f"Vehicle data: base must be the name of a preset, one of {PRESET_NAMES}, got "
+            f"{base_name!r}."
+        )
     if base_name is not None:
         base = preset(base_name)
         for f in FIELDS:
@@ -58,7 +75,22 @@ def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
         if isinstance(item, dict):
             if "value" not in item:
                 raise ValueError(f"Vehicle field {key!r}: a table entry needs a 'value' key.")
-            entries[key] = (item["value"], str(item.get("tag", "")), str(item.get("source", "")))
+            extra = sorted(set(item) - {"value", "tag", "source", "unit"})
+            if extra:
+                raise ValueError(
+                    f"Vehicle field {key!r}: unknown key(s) {extra} in its table; a table holds "
+                    "value, tag, source and unit."
+                )
+            for k in ("tag", "source", "unit"):
+                if k in item and not isinstance(item[k], str):
+                    raise ValueError(f"Vehicle field {key!r}: {k} must be a text, got {item[k]!r}.")
+            unit = _INFO[key].unit
+            if "unit" in item and item["unit"] != unit:
+                raise ValueError(
+                    f"Vehicle field {key!r} is in {unit}, but its table says unit = "
+                    f"{item['unit']!r}; convert the value to {unit} (hsvjax.FIELDS lists the units)."
+                )
+            entries[key] = (item["value"], item.get("tag", ""), item.get("source", ""))
         else:
             entries[key] = (item, "", "")
     missing = [f for f in FIELD_NAMES if f not in entries]
@@ -80,6 +112,11 @@ def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
             )
         try:
             arr = np.asarray(value, dtype=np.float64)
+        except OverflowError:
+            raise ValueError(
+                f"Vehicle field {f.name!r}: {value!r} is beyond the range of a float64 number "
+                f"(about 1.8e308); give a value in {f.unit}."
+            ) from None
         except (TypeError, ValueError) as err:
             raise ValueError(
                 f"Vehicle field {f.name!r}: cannot read {value!r} as numbers ({err})."
@@ -130,7 +167,11 @@ def load_vehicle(path, *, name: str | None = None) -> Vehicle:
         raise ValueError(f"Vehicle file {path} must end in .toml or .json.")
     try:
         text = path.read_text()
-        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+        data = (
+            tomllib.loads(text)
+            if path.suffix.lower() == ".toml"
+            else json.loads(text, object_pairs_hook=_no_duplicate_keys)
+        )
     except (
         ValueError,
         UnicodeDecodeError,
@@ -144,10 +185,18 @@ def load_vehicle(path, *, name: str | None = None) -> Vehicle:
             f"Vehicle file {path} must hold a table of fields (field name -> value), got a "
             f"{type(data).__name__}."
         )
-    for entry in data.values():
-        if isinstance(entry, dict):
-            entry.pop("unit", None)
     return vehicle_from_dict(data, name=name)
+
+
+def _no_duplicate_keys(pairs):
+    """``json.loads`` hook: a key given twice is refused (JSON would keep the last silently; TOML
+    refuses it already)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"the key {k!r} is given twice")
+        out[k] = v
+    return out
 
 
 def save_vehicle(veh: Vehicle, path) -> None:

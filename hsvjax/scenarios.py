@@ -16,9 +16,11 @@ Studies that are more than one simulation are in :mod:`hsvjax.studies` (``hj.stu
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from . import presets, thermoelastic
 from . import uncertainty as unc
@@ -47,6 +49,9 @@ class Scenario(eqx.Module):
     plant_schedule: eqx.Module | None = None
     disturbance: eqx.Module | None = None
 
+    def __check_init__(self):
+        _check_scenario(self)
+
     def apply_limits(self, veh: Vehicle) -> Vehicle:
         """The vehicle with this scenario's input limits."""
         if not self.limits:
@@ -62,9 +67,55 @@ class Scenario(eqx.Module):
         )
 
     def with_duration(self, duration: float, n_save: int | None = None) -> Scenario:
-        """The same scenario over another duration (s)."""
+        """The same scenario over another duration (s, finite and > 0) with ``n_save`` samples
+        (an integer >= 2; default the scenario's). ``ValueError``/``TypeError`` otherwise."""
+        _check_real("duration", duration)
+        if n_save is not None:
+            _check_int("n_save", n_save)
         return dataclasses.replace(
-            self, duration=float(duration), n_save=int(n_save or self.n_save)
+            self,
+            duration=float(duration),
+            n_save=self.n_save if n_save is None else int(n_save),
+        )
+
+
+def _check_real(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise TypeError(f"Scenario: {name} must be a number, got {value!r}.")
+
+
+def _check_int(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"Scenario: {name} must be an integer, got {value!r}.")
+
+
+def _check_scenario(sc):
+    """Durations and steps of a scenario, checked when it is built (``duration``, ``max_step``
+    and ``n_save`` are static: never traced). A NaN or non-positive duration would give a run with
+    no valid sample that reports success."""
+    _check_real("duration", sc.duration)
+    _check_real("max_step", sc.max_step)
+    _check_int("n_save", sc.n_save)
+    if not (math.isfinite(sc.duration) and sc.duration > 0):
+        raise ValueError(
+            f"Scenario {sc.name!r}: duration = {sc.duration!r} s; give a finite duration > 0."
+        )
+    if not (math.isfinite(sc.max_step) and sc.max_step > 0):
+        raise ValueError(
+            f"Scenario {sc.name!r}: max_step = {sc.max_step!r} s; give a finite step > 0."
+        )
+    if sc.n_save < 2:
+        raise ValueError(
+            f"Scenario {sc.name!r}: n_save = {sc.n_save}; save at least 2 samples (start and end)."
+        )
+    mr = sc.mach_range
+    if (
+        len(mr) != 2
+        or any(isinstance(m, bool) or not isinstance(m, (int, float, np.number)) for m in mr)
+        or not (math.isfinite(mr[0]) and math.isfinite(mr[1]) and 0 <= mr[0] < mr[1])
+    ):
+        raise ValueError(
+            f"Scenario {sc.name!r}: mach_range = {mr!r}; give (low, high) with 0 <= low < high."
         )
 
 

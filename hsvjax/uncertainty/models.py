@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._vehicle import FIELD_NAMES, Vehicle
+from .._vehicle import FIELD_NAMES, FIELDS, Vehicle
 from .distributions import Distribution, Normal, Uniform
 
 __all__ = [
@@ -42,7 +42,9 @@ GROUPS: dict[str, tuple[str, ...]] = {
 }
 """Named coefficient groups usable in ``fields``."""
 
-_ENTRY = re.compile(r"^(\w+)\[([\d,\s]+)\]$")
+_ENTRY = re.compile(r"^(\w+)\[([^\]]*)\]$")
+_KIND = {f.name: f.kind for f in FIELDS}
+_BETA_LEN = 8
 
 
 def _resolve_fields(fields) -> tuple[tuple[str, tuple[int, ...] | None], ...]:
@@ -54,16 +56,58 @@ def _resolve_fields(fields) -> tuple[tuple[str, tuple[int, ...] | None], ...]:
         if f in GROUPS:
             out.extend(_resolve_fields(GROUPS[f]))
             continue
+        if not isinstance(f, str):
+            raise TypeError(f"uncertain fields are names (texts), got {f!r}.")
         m = _ENTRY.match(f)
-        name, idx = (m.group(1), tuple(int(s) for s in m.group(2).split(","))) if m else (f, None)
+        name, idx = (m.group(1), _indices(f, m.group(2))) if m else (f, None)
         if name not in FIELD_NAMES:
             raise ValueError(
                 f"Unknown vehicle field or group {f!r}: use a name of hsvjax.FIELDS "
                 f"({', '.join(FIELD_NAMES[:6])}, ...), an entry like 'beta[0,2]', or a group "
                 f"of hsvjax.uncertainty.GROUPS ({', '.join(GROUPS)})."
             )
+        if idx is not None and _KIND[name] == "scalar":
+            raise ValueError(
+                f"Uncertain entry {f!r}: {name!r} is one number, not an array; write {name!r}."
+            )
+        if idx is not None and _KIND[name] == "beta":
+            _check_bounds(f, name, idx, _BETA_LEN, "beta has 8 thrust coefficients")
         out.append((name, idx))
     return tuple(out)
+
+
+def _indices(entry: str, text: str) -> tuple[int, ...]:
+    parts = [p.strip() for p in text.split(",")]
+    if not parts or not all(p.isdigit() for p in parts):
+        raise ValueError(
+            f"Uncertain entry {entry!r}: the indices must be integers >= 0 separated by commas, "
+            f"as in 'beta[0,2]'."
+        )
+    return tuple(int(p) for p in parts)
+
+
+def _check_bounds(entry, name, idx, n, what):
+    past = [i for i in idx if i >= n]
+    if past:
+        raise ValueError(
+            f"Uncertain entry {entry!r} is past the end of {name!r}: {what} (entries 0 to "
+            f"{n - 1}); index {past[0]} would change nothing."
+        )
+
+
+def _check_against(fields, veh: Vehicle) -> None:
+    """ValueError for an entry past the end of the vehicle's array (per-mode fields have one
+    entry per flexible mode of *this* vehicle; JAX's scatter would drop it silently)."""
+    for name, idx in _resolve_fields(fields):
+        if idx is None:
+            continue
+        n = jnp.shape(getattr(veh, name))[-1]
+        what = (
+            "beta has 8 thrust coefficients"
+            if name == "beta"
+            else f"this vehicle ({veh.name}) has {n} flexible mode{'s' if n != 1 else ''}"
+        )
+        _check_bounds(f"{name}[{','.join(map(str, idx))}]", name, idx, n, what)
 
 
 def _combine(old, value, how):
@@ -76,6 +120,8 @@ def _combine(old, value, how):
 
 def _update(veh: Vehicle, name: str, idx, value, how: str) -> Vehicle:
     old = getattr(veh, name)
+    if idx is not None:
+        _check_against(((f"{name}[{','.join(map(str, idx))}]"),), veh)
     if idx is None:
         new = _combine(old, value, how)
     else:
@@ -103,6 +149,9 @@ class Input(eqx.Module):
 
     def with_sigma(self, sigma) -> Input:
         return self
+
+    def check(self, veh: Vehicle) -> None:
+        """``ValueError`` if an entry this input moves is past the end of ``veh``'s array."""
 
     def describe(self) -> dict:
         raise NotImplementedError
@@ -145,6 +194,9 @@ class Param(_OneDraw):
         for name, idx in _resolve_fields(self.fields or (self.name,)):
             veh = _update(veh, name, idx, values[0], self.how)
         return veh
+
+    def check(self, veh):
+        _check_against(self.fields or (self.name,), veh)
 
     def with_sigma(self, sigma):
         return eqx.tree_at(lambda p: p.dist, self, self.dist.scaled(sigma))
@@ -206,6 +258,10 @@ class CorrelatedNormal(Input):
 
     def nominal(self):
         return jnp.ones(len(self.input_names), dtype=jnp.float64)
+
+    def check(self, veh):
+        for f in self.fields:
+            _check_against(f, veh)
 
     def apply(self, veh, values, base):
         for j, f in enumerate(self.fields):
@@ -306,22 +362,41 @@ class Model(eqx.Module):
         """The nominal row (every input at its nominal value)."""
         return jnp.concatenate([p.nominal() for p in self.inputs])
 
+    def check(self, veh: Vehicle) -> None:
+        """``ValueError`` naming an entry past the end of ``veh``'s array (``"omega[2]"`` on a
+        two-mode vehicle: JAX's scatter would drop it, and the input would change nothing).
+        Called by :meth:`vehicle`, :meth:`vehicles`, :meth:`sample_vehicles` and :meth:`sampler`."""
+        for p in self.inputs:
+            p.check(veh)
+
     def vehicle(self, veh: Vehicle, values) -> Vehicle:
         """``veh`` with one row of values applied (in input order)."""
+        self.check(veh)
         return apply_inputs(self.inputs, veh, values)
 
     def vehicles(self, veh: Vehicle, values) -> Vehicle:
         """A batched vehicle (leading axis) from a table of values ``(n, k)``."""
-        return _vehicles(self.inputs, veh, jnp.asarray(values))
+        self.check(veh)
+        values = jnp.asarray(values)
+        if values.ndim != 2 or values.shape[1] != len(self):
+            raise ValueError(
+                f"uncertainty.Model.vehicles: values must be a table (n, {len(self)}) with one "
+                f"column per input {list(self.names)}, got shape {values.shape}."
+            )
+        return _vehicles(self.inputs, veh, values)
 
     def sample_vehicles(self, veh: Vehicle, key, n: int) -> Vehicle:
         """``n`` perturbed copies of ``veh`` (a batched vehicle): rows ``0 … n-1`` of the sample
         table drawn from ``key``."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"sample_vehicles: n must be an integer >= 1, got {n!r}.")
+        self.check(veh)
         return self.vehicles(veh, self.sample_batch(key, jnp.arange(n)))
 
     def sampler(self, veh: Vehicle):
         """``sampler(key, n)`` -> :meth:`sample_vehicles` (e.g. for a resampling
         :class:`hsvjax.tuning.Ensemble`)."""
+        self.check(veh)
         return lambda key, n: self.sample_vehicles(veh, key, n)
 
     def with_sigma(self, sigma: float, name: str | None = None) -> Model:
