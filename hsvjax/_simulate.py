@@ -34,7 +34,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import atmosphere
-from ._dynamics import Forces, Inputs, State, actual_inputs, dynamics, forces, state_scale
+from ._dynamics import (
+    STATE_FIELDS,
+    Forces,
+    Inputs,
+    State,
+    actual_inputs,
+    dynamics,
+    forces,
+    state_scale,
+)
 from ._trim import trim
 from ._vehicle import Vehicle
 from .controllers.base import Controller, measure
@@ -321,6 +330,7 @@ def simulate(
         raise TypeError(
             "simulate(veh, ctrl, scenario): ctrl must be an hsvjax.controllers.Controller."
         )
+    _check_compatible(veh, ctrl, scenario, max_steps, saturation)
     _check_gains(ctrl)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if solver is None:
@@ -354,6 +364,60 @@ def simulate(
                 f"{float(jnp.min(res.t_end)):.2f} s: {SimResult[res.result]}"
             )
     return res
+
+
+def _check_compatible(veh, ctrl, scenario, max_steps, saturation):
+    """Clear errors before tracing (issue 31): options, and a controller that cannot fly this plant
+    (a deep shape error inside the solver otherwise). Structure only: no array is read."""
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"simulate: max_steps must be an integer >= 1, got {max_steps!r}.")
+    if saturation not in ("hard", "smooth", "none"):
+        raise ValueError(
+            f"simulate: saturation must be 'hard', 'smooth' or 'none', got {saturation!r}."
+        )
+    if not isinstance(veh, Vehicle):
+        raise TypeError(f"simulate(veh, ...): veh must be an hsvjax.Vehicle, got {type(veh)}.")
+    name = type(ctrl).__name__
+    measures = tuple(ctrl.measures)
+    unknown = [m for m in measures if m not in STATE_FIELDS]
+    if unknown:
+        raise ValueError(f"{name} measures unknown state(s) {unknown}; choose from {STATE_FIELDS}.")
+    plant = set(STATE_FIELDS) - {"Phi", "Phi_dot", "delta_e", "delta_c"}
+    if scenario.actuators:
+        plant |= {"Phi", "Phi_dot", "delta_e"} | ({"delta_c"} if scenario.canard_input else set())
+    missing = [m for m in measures if m not in plant]
+    if missing:
+        raise ValueError(
+            f"{name} measures {missing}, which the plant of scenario {scenario.name!r} does not "
+            f"have (its states: {[f for f in STATE_FIELDS if f in plant]}; actuator states exist "
+            "only when the scenario includes actuators)."
+        )
+    n = veh.n_modes
+    if {"eta", "eta_dot"} & set(measures):
+        designs = [
+            leaf
+            for leaf in jax.tree_util.tree_leaves(ctrl, is_leaf=lambda x: isinstance(x, Vehicle))
+            if isinstance(leaf, Vehicle)
+        ]
+        for d in designs:
+            if d.n_modes != n:
+                raise ValueError(
+                    f"{name} was designed for a vehicle with {d.n_modes} flexible modes "
+                    f"({d.name!r}) and reads the flexible states, but the plant {veh.name!r} has "
+                    f"{n}: design the controller on a vehicle of the plant's family (e.g. build "
+                    "it from hj.presets.get(scenario.preset))."
+                )
+    inputs = getattr(ctrl, "input_names", None)
+    if inputs is None:
+        inputs = getattr(getattr(ctrl, "base", None), "input_names", None)
+    if inputs is not None and not scenario.canard_input:
+        canard = [u for u in inputs if u in ("delta_c", "delta_c_c")]
+        if canard:
+            raise ValueError(
+                f"{name} commands the canard ({canard[0]}), but scenario {scenario.name!r} has no "
+                "independent canard input (canard_input=False): design it with inputs "
+                "('Phi', 'delta_e') or fly a scenario with canard_input=True."
+            )
 
 
 def _check_gains(ctrl):
