@@ -14,6 +14,10 @@
   closed-loop modes); :func:`sensitivity` — ``S = (I + L)^-1``.
 * :func:`singular_values` — the singular values of ``H(jw)`` (sigma plot).
 
+Every LAPACK call (the complex solves, singular values, the controller-state least squares,
+the inverses that close loops) runs one matrix at a time under ``vmap`` (:mod:`hsvjax._linalg`:
+batched calls can deadlock XLA's CPU thread pool), with the numbers of the unbatched calls.
+
 Units: rad/s for frequencies; the models' own units for the gains (ft, ft/s, rad, fuel ratio).
 """
 
@@ -85,7 +89,7 @@ def _state_scale(sys):
     scales = getattr(sys, "scales", None)
     sx = scales()[0] if callable(scales) else None
     n = jnp.shape(sys.A)[-1]
-    if sx is None or jnp.ndim(sx) < 1 or jnp.shape(sx)[-1] != n:
+    if n == 0 or sx is None or jnp.ndim(sx) < 1 or jnp.shape(sx)[-1] != n:
         return jnp.ones(n)
     sx = jnp.asarray(sx, dtype=float)
     return sx.reshape(-1, n)[0]  # one balancing for a whole batch (the first member's)
@@ -172,7 +176,7 @@ def evaluate(sys, s):
 def singular_values(sys, omega):
     """Singular values of ``H(jw)``, shape ``(*batch, len(omega), min(p, m))``, descending."""
     H = frequency_response(sys, omega).response
-    return jnp.linalg.svd(H, compute_uv=False)
+    return _linalg.singular_values(H)
 
 
 # --------------------------------------------------------------------------- loop transfers
@@ -284,7 +288,7 @@ def _loop_transfer(veh, ctrl, scenario, at, tp, solve_state):
         p = jnp.zeros(n_c)
         for _ in range(3):  # the laws are affine (or nearly) in their states: Gauss-Newton
             J = jax.jacfwd(resid)(p)
-            p = p - jnp.linalg.lstsq(J, resid(p))[0]
+            p = p - _linalg.lstsq(J, resid(p))
         xc0 = xc_flat0 + sc * p
     else:
         xc0 = xc_flat0
@@ -391,7 +395,7 @@ def loop_at_a_time(L, i: int) -> Linearization:
     Doi = D[..., o, :][..., [i]]
     Doo = D[..., o, :][..., o]
     # the other loops closed with negative feedback: d_o = -y_o
-    M = jnp.linalg.inv(jnp.eye(len(o)) + Doo)
+    M = _linalg.inv(jnp.eye(len(o)) + Doo)
     A_i = A - Bo @ M @ Co
     B_i = Bi - Bo @ M @ Doi
     C_i = Ci - Dio @ M @ Co
@@ -416,7 +420,7 @@ def feedback(L) -> Linearization:
     :func:`hsvjax.modal_damping`)."""
     A, B, C, D = _as_linear(L, "feedback")
     m = B.shape[-1]
-    M = jnp.linalg.inv(jnp.eye(m) + D)
+    M = _linalg.inv(jnp.eye(m) + D)
     names = tuple(getattr(L, "input_names", ()))
     return Linearization(
         A=A - B @ M @ C,

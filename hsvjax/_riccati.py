@@ -5,13 +5,17 @@
 of the Hamiltonian matrix (``jnp.linalg.eig``) and polishes it with Newton–Kleinman steps; the
 derivative comes from differentiating the equation itself (a closed-loop Lyapunov solve), so it
 is exact and independent of how the forward solve got there. Sizes up to a few tens of states
-(the Lyapunov solves use a Kronecker form).
+(the Lyapunov solves use a Kronecker form). Every LAPACK call (eigenvectors, solves) runs one
+matrix at a time under ``vmap`` (:mod:`hsvjax._linalg`: batched calls can deadlock XLA's CPU
+thread pool), with the numbers of the plain ``jnp.linalg`` calls.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from . import _linalg
 
 
 def solve_lyapunov(Ac, W):
@@ -20,22 +24,22 @@ def solve_lyapunov(Ac, W):
     eye = jnp.eye(n, dtype=Ac.dtype)
     # vec(Ac^T X) = (I kron Ac^T) vec X ; vec(X Ac) = (Ac^T kron I) vec X  (column-major vec)
     L = jnp.kron(eye, Ac.T) + jnp.kron(Ac.T, eye)
-    x = jnp.linalg.solve(L, -W.T.reshape(-1))
+    x = _linalg.linear_solve(L, -W.T.reshape(-1))
     X = x.reshape(n, n).T
     return 0.5 * (X + X.T)
 
 
 def _care_forward(A, B, Q, R):
     n = A.shape[-1]
-    G = B @ jnp.linalg.solve(R, B.T)
+    G = B @ _linalg.solve(R, B.T)
     H = jnp.block([[A, -G], [-Q, -A.T]])
-    w, V = jnp.linalg.eig(H)
+    w, V = _linalg.eig(H)
     order = jnp.argsort(jnp.real(w))
     Vs = V[:, order[:n]]
-    P = jnp.real(jnp.linalg.solve(Vs[:n].T, Vs[n:].T).T)  # V2 V1^-1
+    P = jnp.real(_linalg.solve(Vs[:n].T, Vs[n:].T).T)  # V2 V1^-1
     P = 0.5 * (P + P.T)
     for _ in range(3):  # Newton–Kleinman polish
-        K = jnp.linalg.solve(R, B.T @ P)
+        K = _linalg.solve(R, B.T @ P)
         Ac = A - B @ K
         P = solve_lyapunov(Ac, Q + K.T @ R @ K)
     return P
@@ -52,7 +56,7 @@ def _care_jvp(primals, tangents):
     A, B, Q, R = primals
     dA, dB, dQ, dR = tangents
     P = care(A, B, Q, R)
-    Rinv_Bt = jnp.linalg.solve(R, B.T)
+    Rinv_Bt = _linalg.solve(R, B.T)
     Ac = A - B @ (Rinv_Bt @ P)
     dG = dB @ Rinv_Bt + Rinv_Bt.T @ dB.T - Rinv_Bt.T @ dR @ Rinv_Bt
     W = dA.T @ P + P @ dA - P @ dG @ P + dQ
@@ -65,4 +69,4 @@ def lqr(A, B, Q, R):
     """LQR gain ``K = R^-1 B^T P`` (u = -K x) and the Riccati solution P."""
     A, B, Q, R = (jnp.asarray(M, dtype=float) for M in (A, B, Q, R))
     P = care(A, B, Q, R)
-    return jnp.linalg.solve(R, B.T @ P), P
+    return _linalg.solve(R, B.T @ P), P
