@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import _linalg, atmosphere
+from . import atmosphere
 from ._dynamics import Inputs, State, dynamics
 from ._vehicle import Vehicle, deg
 
@@ -30,6 +30,11 @@ class TrimResult(eqx.Enumeration):
         "no altitude inside the atmosphere model (0 to about 282,000 ft) gives the "
         "requested condition, or it is not finite"
     )
+    gamma_range = "the flight-path angle gamma is not finite or not strictly between -90 and 90 deg"
+    fit_envelope = (
+        "the trim condition is outside the envelope the curve fits are used over: Mach 4 to 16, "
+        "qbar 100 to 10,000 psf"
+    )
 
 
 class FlightCondition(eqx.Module):
@@ -45,6 +50,8 @@ class FlightCondition(eqx.Module):
     gamma: jax.Array = 0.0
 
     def __init__(self, h=None, V=None, mach=None, qbar=None, gamma=0.0):
+        for name, v in (("h", h), ("V", V), ("mach", mach), ("qbar", qbar), ("gamma", gamma)):
+            _check_number_type(name, v)
         given = tuple(
             k for k, v in (("h", h), ("V", V), ("mach", mach), ("qbar", qbar)) if v is not None
         )
@@ -70,6 +77,36 @@ _RULES = {
     "qbar": (0.0, None, "a dynamic pressure in psf above 0"),
     "gamma": (-np.pi / 2, np.pi / 2, "a flight-path angle in rad strictly between -pi/2 and pi/2"),
 }
+
+
+#: Where trims are trusted: the curve fits are of one vehicle near Mach 8-10 and qbar 2000 psf, and
+#: thrust is scaled linearly in qbar away from it. A trim outside this box is flagged
+#: ``fit_envelope`` (its numbers are an extrapolation), e.g. Mach 8 at sea level (~95,000 psf).
+FIT_ENVELOPE = dict(mach=(4.0, 16.0), qbar=(100.0, 10_000.0))
+
+_UNITS = dict(h="ft", V="ft/s", mach="", qbar="psf", gamma="rad")
+
+
+def _check_number_type(name, v):
+    """TypeError for a text, bool, None-in-a-list or other non-number (no silent coercion:
+    ``float(True)`` is 1, and a quoted number in a file is a mistake to report, not to read)."""
+    if v is None or isinstance(v, jax.core.Tracer):
+        return
+    if isinstance(v, (bool, np.bool_, str, bytes)):
+        bad = True
+    else:
+        try:
+            kind = np.asarray(v).dtype.kind
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return
+        except (TypeError, ValueError):
+            kind = "O"
+        bad = kind not in "fiu"
+    if bad:
+        unit = f" in {_UNITS[name]}" if _UNITS[name] else ""
+        raise TypeError(
+            f"FlightCondition: {name} must be a number or an array of numbers{unit}, got {v!r}."
+        )
 
 
 def _check_condition(cond):
@@ -177,12 +214,11 @@ def _resolve_condition(veh: Vehicle, cond: FlightCondition):
         h_guess = veh.h0 - veh.hs * jnp.log(2.0 * cond.qbar / (veh.rho0 * (980.0 * cond.mach) ** 2))
         sol = optx.root_find(
             fn,
-            optx.Newton(rtol=1e-13, atol=1e-13, linear_solver=_linalg.LU()),
+            optx.Newton(rtol=1e-13, atol=1e-13),
             h_guess / 1e4,
             (cond.mach, cond.qbar),
             throw=False,
             max_steps=50,
-            adjoint=optx.ImplicitAdjoint(linear_solver=_linalg.LU()),
         )
         h = sol.value * 1e4
         ok = sol.result == optx.RESULTS.successful
@@ -208,38 +244,35 @@ def _trim_core(veh, cond, delta_c, rtol, atol, max_steps):
     gamma = cond.gamma
     n = veh.omega.shape[-1]
     z0 = jnp.concatenate([jnp.array([0.03, 0.3, 0.2]), jnp.zeros(n)])
-    # LU one member at a time under vmap, in the Newton steps and the implicit derivative
-    # (hsvjax/_linalg.py: batched LAPACK calls can deadlock XLA's CPU thread pool)
-    solver = optx.Newton(rtol=rtol, atol=atol, linear_solver=_linalg.LU())
+    solver = optx.Newton(rtol=rtol, atol=atol)
     args = (veh, h, V, gamma, delta_c)
-    adjoint = optx.ImplicitAdjoint(linear_solver=_linalg.LU())
-    sol = optx.root_find(
-        _residual, solver, z0, args, throw=False, max_steps=max_steps, adjoint=adjoint
-    )
+    sol = optx.root_find(_residual, solver, z0, args, throw=False, max_steps=max_steps)
     z = sol.value
     res = jnp.max(jnp.abs(_residual(z, args)))
     alpha, Phi, de, eta = z[0], z[1], z[2], z[3:]
     x = State(h, V, alpha, alpha + gamma, jnp.zeros_like(alpha), eta, jnp.zeros(n))
     u = Inputs(Phi, de, delta_c)
     converged = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(z)) & (res < 1e-8)
+    # Checks that hold under jit/vmap, where FlightCondition's own checks are skipped (a condition
+    # built from traced numbers): gamma's range, and the envelope of the fits.
+    gamma_ok = jnp.isfinite(gamma) & (jnp.abs(gamma) < jnp.pi / 2)
+    mach = atmosphere.mach(h, V)
+    qbar = atmosphere.dynamic_pressure(h, V, veh.rho0, veh.h0, veh.hs)
+    (m_lo, m_hi), (q_lo, q_hi) = FIT_ENVELOPE["mach"], FIT_ENVELOPE["qbar"]
+    inside = (mach >= m_lo) & (mach <= m_hi) & (qbar >= q_lo) & (qbar <= q_hi)
     R = TrimResult
-    result = R.where(
-        ~alt_ok,
-        R.altitude_not_found,
-        R.where(
-            ~converged,
-            R.not_converged,
-            R.where(
-                (alpha < veh.alpha_min) | (alpha > veh.alpha_max),
-                R.alpha_envelope,
-                R.where(
-                    (Phi < veh.Phi_min) | (Phi > veh.Phi_max),
-                    R.Phi_limit,
-                    R.where((de < veh.de_min) | (de > veh.de_max), R.delta_e_limit, R.successful),
-                ),
-            ),
-        ),
+    checks = (  # in order: the first that fails names the result
+        (~gamma_ok, R.gamma_range),
+        (~alt_ok, R.altitude_not_found),
+        (~converged, R.not_converged),
+        ((alpha < veh.alpha_min) | (alpha > veh.alpha_max), R.alpha_envelope),
+        ((Phi < veh.Phi_min) | (Phi > veh.Phi_max), R.Phi_limit),
+        ((de < veh.de_min) | (de > veh.de_max), R.delta_e_limit),
+        (~inside, R.fit_envelope),
     )
+    result = R.successful
+    for bad, code in reversed(checks):
+        result = R.where(bad, code, result)
     return TrimPoint(x=x, u=u, result=result, residual=res)
 
 
@@ -266,7 +299,10 @@ def trim(
         rtol, atol, max_steps: Newton tolerances and iteration cap.
 
     Returns a :class:`TrimPoint`. Works under ``jax.vmap`` (use ``throw=False`` to get per-member
-    results) and ``jax.grad`` (implicit differentiation).
+    results) and ``jax.grad`` (implicit differentiation). Besides the solve and the limits, the
+    result flags a flight-path angle that is not finite or not within (-90, 90) deg
+    (``gamma_range``) and a condition outside :data:`FIT_ENVELOPE` (``fit_envelope``), per member
+    and under ``jit``, where :class:`FlightCondition` cannot check traced numbers itself.
     """
     if not isinstance(condition, FlightCondition):
         raise TypeError("trim(veh, condition): condition must be an hsvjax.FlightCondition.")
@@ -307,6 +343,12 @@ def _raise_if_failed(veh, tp):
         ): f"delta_e range [{deg(float(np.min(veh.de_min))):.1f}, {deg(float(np.max(veh.de_max))):.1f}] deg",
     }
     extra = f" (limit: {limits[int(code)]})" if int(code) in limits else ""
+    if int(code) == int(TrimResult.fit_envelope._value):
+        qbar = atmosphere.dynamic_pressure(tp.x.h, tp.x.V, veh.rho0, veh.h0, veh.hs)
+        extra = (
+            f" (this condition: Mach {pick(atmosphere.mach(tp.x.h, tp.x.V)):.2f}, qbar "
+            f"{pick(qbar):,.0f} psf)"
+        )
     where = f" for member {idx} of the batch" if bad.ndim and bad.size > 1 else ""
     raise ValueError(
         f"Trim failed{where}: {msg}{extra}. Solution found: {detail}. Choose a flight condition "
