@@ -471,3 +471,257 @@ def test_no_warning_escapes_for_good_input(parker, nominal_condition):
         warnings.simplefilter("error")
         hj.FlightCondition(h=85_000.0, V=7702.0808)
         hj.vehicle_from_dict(hj.vehicle_to_dict(parker))
+
+
+# ---- issue 31: no silent no-ops, clear errors at the API boundary ------------------------------
+
+
+def test_vehicle_json_with_a_key_given_twice_is_refused(parker_dict, tmp_path):
+    text = json.dumps(parker_dict)
+    twice = text[:-1] + ', "m": {"value": 1.0}}'  # "m" again at the end: JSON keeps the last
+    with pytest.raises(ValueError, match=r"Vehicle file .*\(the key 'm' is given twice\)"):
+        _load(tmp_path, twice)
+    inner = '{"base": "parker2007", "m": {"value": 300.0, "value": 3.0}}'
+    with pytest.raises(ValueError, match="the key 'value' is given twice"):
+        _load(tmp_path, inner)
+
+
+@pytest.mark.parametrize("base", [["parker2007"], 3, True, {"name": "parker2007"}, "parker"])
+def test_vehicle_file_base_that_is_not_a_preset_name(base):
+    with pytest.raises(ValueError, match=r"base must be the name of a preset.*parker2007"):
+        hj.vehicle_from_dict({"base": base, "m": 100.0})
+
+
+@FAST
+@given(
+    field=st.sampled_from([f.name for f in hj.FIELDS]),
+    big=st.integers(min_value=2**1024, max_value=2**1100),
+    sign=st.sampled_from([1, -1]),
+)
+def test_vehicle_file_with_an_integer_beyond_float64_names_the_field(parker_dict, field, big, sign):
+    data = json.loads(json.dumps(parker_dict))
+    v = data[field]["value"]
+    data[field]["value"] = [sign * big] + v[1:] if isinstance(v, list) else sign * big
+    with pytest.raises(ValueError, match=f"field '{field}'.*beyond the range of a float64"):
+        hj.vehicle_from_dict(data)
+
+
+def test_vehicle_file_table_keys_units_and_tags_are_checked(parker_dict, tmp_path):
+    entry = lambda **kw: {"base": "parker2007", "m": {"value": 300.0, **kw}}
+    with pytest.raises(ValueError, match=r"'m': unknown key\(s\) \['valeu'\]"):
+        hj.vehicle_from_dict(entry(valeu=1.0))
+    with pytest.raises(ValueError, match=r"'m' is in slug/ft, but its table says unit = 'kg'"):
+        hj.vehicle_from_dict(entry(unit="kg"))
+    for key, bad in (("tag", 1), ("source", None), ("tag", True)):
+        with pytest.raises(ValueError, match=f"'m': {key} must be a text"):
+            hj.vehicle_from_dict(entry(**{key: bad}))
+    with pytest.raises(TypeError, match="data must be a dict"):
+        hj.vehicle_from_dict([("m", 1.0)])
+    # the file save_vehicle writes (with units) reads back
+    hj.save_vehicle(hj.presets.parker2007(), tmp_path / "v.json")
+    assert float(hj.load_vehicle(tmp_path / "v.json").m) == float(parker_dict["m"]["value"])
+    assert float(hj.vehicle_from_dict(entry(unit="slug/ft", tag="A")).m) == 300.0
+
+
+@FAST
+@given(
+    name=st.sampled_from(["h", "V", "gamma"]),
+    bad=st.sampled_from(["85000", "", b"1", True, False, np.bool_(True), [1.0, "2"], [1.0, None]]),
+)
+def test_flight_condition_refuses_texts_and_bools(name, bad):
+    kw = {"h": 85_000.0, "V": 7702.0, name: bad}
+    with pytest.raises(TypeError, match=f"FlightCondition: {name} must be a number"):
+        hj.FlightCondition(**kw)
+
+
+def test_trim_at_gamma_180_under_jit_is_flagged_not_successful(parker):
+    def one(g):
+        return hj.trim(parker, hj.FlightCondition(h=85_000.0, V=7702.0808, gamma=g), throw=False)
+
+    tp = jax.jit(one)(jnp.pi)
+    assert int(tp.result._value) == TRIM_CODE["gamma_range"]
+    codes = jax.jit(jax.vmap(one))(jnp.array([0.0, jnp.pi, jnp.nan, -jnp.pi / 2])).result._value
+    assert [int(c) for c in codes] == [
+        TRIM_CODE["successful"],
+        TRIM_CODE["gamma_range"],
+        TRIM_CODE["gamma_range"],
+        TRIM_CODE["gamma_range"],
+    ]
+    with pytest.raises(Exception, match="flight-path angle"):  # throw=True under jit
+        jax.block_until_ready(
+            jax.jit(lambda g: hj.trim(parker, hj.FlightCondition(h=85_000.0, V=7702.0, gamma=g)))(
+                jnp.pi
+            )
+        )
+
+
+def test_trim_outside_the_fits_envelope_is_refused_eagerly_and_flagged_per_member(parker):
+    with pytest.raises(ValueError, match=r"outside the envelope .*this condition: Mach 8\.00"):
+        hj.trim(parker, hj.FlightCondition(h=0.0, mach=8.0))  # ~1.4e5 psf
+    cond = hj.FlightCondition(
+        h=jnp.array([85_000.0, 0.0, 85_000.0]), mach=jnp.array([7.8, 8.0, 20.0]), gamma=jnp.zeros(3)
+    )
+    tp = jax.vmap(lambda c: hj.trim(parker, c, throw=False))(cond)
+    assert [int(c) for c in tp.result._value] == [
+        TRIM_CODE["successful"],
+        TRIM_CODE["fit_envelope"],
+        TRIM_CODE["fit_envelope"],
+    ]
+    lo, hi = hj._trim.FIT_ENVELOPE["qbar"]
+    assert lo < 2000.0 < hi  # the fits' own dynamic pressure is inside
+
+
+@FAST
+@given(
+    duration=st.one_of(
+        st.floats(max_value=0.0, allow_nan=False, allow_infinity=True),
+        st.sampled_from([float("nan"), float("inf")]),
+    )
+)
+def test_scenario_duration_that_is_not_finite_and_positive_is_refused(duration):
+    with pytest.raises(ValueError, match="give a finite duration > 0"):
+        hj.scenarios.get("fpa_step").with_duration(duration)
+
+
+@pytest.mark.parametrize(
+    "kw,err,match",
+    [
+        (dict(duration=1.0, n_save=1), ValueError, "save at least 2 samples"),
+        (dict(duration=1.0, n_save=0), ValueError, "save at least 2 samples"),
+        (dict(duration=1.0, n_save=2.5), TypeError, "n_save must be an integer"),
+        (dict(duration="3"), TypeError, "duration must be a number"),
+        (dict(duration=True), TypeError, "duration must be a number"),
+    ],
+)
+def test_scenario_steps_are_checked(kw, err, match):
+    with pytest.raises(err, match=match):
+        hj.scenarios.get("parker_climb").with_duration(**kw)
+
+
+def test_scenario_built_with_a_bad_step_or_mach_range_is_refused(nominal_condition):
+    base = hj.scenarios.get("parker_climb")
+    import dataclasses
+
+    for kw, match in [
+        (dict(max_step=0.0), "max_step = 0.0"),
+        (dict(max_step=float("nan")), "max_step = nan"),
+        (dict(mach_range=(16.0, 4.0)), "mach_range"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(base, **kw)
+
+
+def test_uncertain_entry_past_the_end_of_its_array_is_refused(parker, three):
+    U = hj.uncertainty
+    with pytest.raises(ValueError, match=r"'beta\[9\]' is past the end of 'beta'.*entries 0 to 7"):
+        U.Param("b", U.Normal(1.0, 0.1), ("beta[9]",))
+    with pytest.raises(ValueError, match=r"'m' is one number"):
+        U.Param("m", U.Normal(1.0, 0.1), ("m[0]",))
+    with pytest.raises(ValueError, match="integers >= 0"):
+        U.Param("b", U.Normal(1.0, 0.1), ("beta[-1]",))
+    model = U.Model([U.Param("w3", U.Normal(1.0, 0.1), ("omega[2]",))])
+    past = r"'omega\[2\]' is past the end of 'omega': this vehicle \(parker2007\) has 2 flexible"
+    for build in (
+        lambda: model.sample_vehicles(parker, jax.random.key(0), 2),
+        lambda: model.vehicle(parker, model.nominal()),
+        lambda: model.sampler(parker),
+        lambda: U.apply_inputs(model.inputs, parker, model.nominal()),  # the check under vmap too
+        lambda: jax.jit(lambda v: model.vehicles(parker, v))(jnp.ones((2, 1))),
+    ):
+        with pytest.raises(ValueError, match=past):
+            build()
+    corr = U.CorrelatedNormal(["a", "b"], ["m", "zeta[2]"], [0.1, 0.1], np.eye(2))
+    with pytest.raises(ValueError, match=r"'zeta\[2\]' is past the end"):
+        U.Model([corr]).check(parker)
+    # on the three-mode vehicle the entry exists and moves only that mode
+    vs = model.sample_vehicles(three, jax.random.key(0), 3)
+    om = np.asarray(vs.omega)
+    assert np.all(om[:, :2] == np.asarray(three.omega)[:2]) and np.all(om[:, 2] != three.omega[2])
+
+
+class _One(eqx.Module):
+    k: jax.Array
+
+
+def _space(**kw):
+    return hj.tuning.GainSpace(
+        {"k": 2.0, "j": 1.0},
+        {"k": (0.1, 10.0), "j": (0.5, 2.0)},
+        lambda c, g: eqx.tree_at(lambda p: p.k, c, g["k"] * g["j"]),
+        **kw,
+    )
+
+
+def test_misspelled_gain_and_bound_names_are_refused_listing_the_valid_ones(three):
+    with pytest.raises(ValueError, match=r"unknown bound name\(s\) \['kk'\].*\['k', 'j'\]"):
+        hj.tuning.GainSpace({"k": 2.0, "j": 1.0}, {"kk": (0.1, 10.0)}, lambda c, g: c)
+    ctrl = hj.controllers.Hierarchical.new(three)
+    with pytest.raises(ValueError, match=r"hierarchical_space: unknown bound name\(s\) \['k2'\]"):
+        hj.tuning.hierarchical_space(ctrl, bounds={"k2": (0.0, 1.0)})
+    with pytest.raises(ValueError, match=r"rise_space: unknown bound name\(s\) \['ks'\]"):
+        hj.tuning.rise_space(None, bounds={"ks": (1.0, 2.0)})
+    with pytest.raises(ValueError, match="bounds must be a pair"):
+        hj.tuning.GainSpace({"k": 2.0}, {"k": 1.0}, lambda c, g: c)
+    prob = hj.tuning.Problem(_space(), _One(k=jnp.asarray(2.0)), lambda c, key=None: c.k**2)
+    with pytest.raises(ValueError, match=r"evaluate: unknown gain name\(s\) \['K'\]"):
+        hj.tuning.evaluate(prob, {"K": 1.0})
+    assert hj.tuning.evaluate(prob, {"k": 3.0}) == pytest.approx(9.0)
+    for call in (
+        lambda: prob.space.with_gains(prob.ctrl, {"kk": 1.0}),
+        lambda: prob.space.with_initial({"kk": 1.0}),
+        lambda: prob.space.params({"kk": 1.0}),
+        lambda: prob.space.sample(jax.random.key(0), 2, {"kk": (0.0, 1.0)}),
+    ):
+        with pytest.raises(ValueError, match=r"\['kk'\]"):
+            call()
+    with pytest.raises(ValueError, match="not free gains"):
+        hj.tuning.random_search(
+            hj.tuning.Problem(_space(free=("k",)), prob.ctrl, prob.objective),
+            2,
+            jax.random.key(0),
+            ranges={"j": (0.5, 1.0)},
+        )
+
+
+@pytest.mark.parametrize(
+    "call,err,match",
+    [
+        (lambda p: hj.tuning.random_search(p, -4, jax.random.key(0)), ValueError, "n_samples"),
+        (lambda p: hj.tuning.random_search(p, 0, jax.random.key(0)), ValueError, "n_samples"),
+        (lambda p: hj.tuning.random_search(p, 4.0, jax.random.key(0)), TypeError, "n_samples"),
+        (lambda p: hj.tuning.random_search(p, 4, jax.random.key(0), batch=0), ValueError, "batch"),
+        (lambda p: hj.tuning.optimize(p, steps=0), ValueError, "steps must be at least 1"),
+        (lambda p: hj.tuning.optimize(p, steps=-5), ValueError, "steps must be at least 1"),
+        (lambda p: hj.tuning.optimize(p, patience=0), ValueError, "patience"),
+        (lambda p: hj.tuning.optimize(p, starts=-1), ValueError, "starts"),
+        (lambda p: hj.tuning.optimize(p, max_wall=-1.0), ValueError, "max_wall"),
+        (lambda p: hj.tuning.optimize(p, params={"z": 0.0}), ValueError, "params must be"),
+    ],
+)
+def test_tuning_counts_are_checked_before_any_compile(call, err, match):
+    prob = hj.tuning.Problem(_space(), _One(k=jnp.asarray(2.0)), lambda c, key=None: c.k**2)
+    with pytest.raises(err, match=match):
+        call(prob)
+
+
+@pytest.mark.parametrize("max_steps", [-5, 0, 2.5, True])
+def test_simulate_max_steps_is_checked_before_tracing(parker, climb, max_steps):
+    with pytest.raises(ValueError, match="max_steps must be an integer >= 1"):
+        hj.simulate(parker, _Gain(k=jnp.array([0.0, -0.1])), climb, max_steps=max_steps)
+
+
+def test_controller_for_another_vehicle_family_is_refused_before_tracing(parker, three):
+    sc = hj.scenarios.get("fpa_step").with_duration(0.1, n_save=2)
+    hier = hj.controllers.Hierarchical.new(three)
+    with pytest.raises(
+        ValueError, match=r"designed for a vehicle with 3 flexible modes .*'parker2007' has 2"
+    ):
+        hj.simulate(parker, hier, sc)
+    with pytest.raises(ValueError, match="designed for a vehicle with 3 flexible modes"):
+        hj.simulate_ensemble(jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), parker), hier, sc)
+    fl = hj.controllers.FeedbackLinearization.parker2007(parker)  # reads Phi, Phi_dot
+    with pytest.raises(
+        ValueError,
+        match=r"measures \['Phi', 'Phi_dot'\], which the plant of scenario 'thermal_tracking'",
+    ):
+        hj.simulate(three, fl, hj.scenarios.get("thermal_tracking"))
