@@ -306,6 +306,13 @@ def trim(
     """
     if not isinstance(condition, FlightCondition):
         raise TypeError("trim(veh, condition): condition must be an hsvjax.FlightCondition.")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"trim: max_steps must be an integer >= 1, got {max_steps!r}.")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if isinstance(tol, bool) or (
+            isinstance(tol, (int, float)) and not (np.isfinite(tol) and tol > 0)
+        ):
+            raise ValueError(f"trim: {name} must be a finite number > 0, got {tol!r}.")
     if delta_c is not None:
         delta_c = jnp.asarray(delta_c, dtype=float)
     tp = _trim_core(veh, condition, delta_c, rtol, atol, max_steps)

@@ -227,6 +227,13 @@ class Vehicle(eqx.Module):
 
     def __check_init__(self):
         _require_x64()
+        if not isinstance(self.name, str):
+            raise TypeError(f"Vehicle: name must be a text, got {self.name!r}.")
+        if not isinstance(self.mode_forces_scale_with_qbar, (bool, np.bool_)):
+            raise TypeError(
+                "Vehicle: mode_forces_scale_with_qbar must be True or False, got "
+                f"{self.mode_forces_scale_with_qbar!r}."
+            )
         values = {}
         for f in FIELDS:
             v = _concrete(getattr(self, f.name))
@@ -238,7 +245,8 @@ class Vehicle(eqx.Module):
             v = values[f.name]
             if not np.issubdtype(v.dtype, np.floating):
                 raise ValueError(
-                    f"Vehicle field {f.name!r} must be a float array, got dtype {v.dtype}."
+                    f"Vehicle field {f.name!r} must be a float array, got dtype {v.dtype}; give "
+                    f"floats in {f.unit} (jnp.asarray(value, dtype=float))."
                 )
             if np.any(np.isnan(v)):
                 raise ValueError(

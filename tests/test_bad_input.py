@@ -674,13 +674,8 @@ def test_misspelled_gain_and_bound_names_are_refused_listing_the_valid_ones(thre
     ):
         with pytest.raises(ValueError, match=r"\['kk'\]"):
             call()
-    with pytest.raises(ValueError, match="not free gains"):
-        hj.tuning.random_search(
-            hj.tuning.Problem(_space(free=("k",)), prob.ctrl, prob.objective),
-            2,
-            jax.random.key(0),
-            ranges={"j": (0.5, 1.0)},
-        )
+    with pytest.raises(ValueError, match=r"random_search: unknown range name\(s\) \['jj'\]"):
+        hj.tuning.random_search(prob, 2, jax.random.key(0), ranges={"jj": (0.5, 1.0)})
 
 
 @pytest.mark.parametrize(
@@ -725,3 +720,28 @@ def test_controller_for_another_vehicle_family_is_refused_before_tracing(parker,
         match=r"measures \['Phi', 'Phi_dot'\], which the plant of scenario 'thermal_tracking'",
     ):
         hj.simulate(three, fl, hj.scenarios.get("thermal_tracking"))
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(max_steps=-5), "max_steps must be an integer >= 1"),
+        (dict(max_steps=0), "max_steps must be an integer >= 1"),
+        (dict(max_steps=10.0), "max_steps must be an integer >= 1"),
+        (dict(rtol=0.0), "rtol must be a finite number > 0"),
+        (dict(atol=float("nan")), "atol must be a finite number > 0"),
+    ],
+)
+def test_trim_options_are_checked(parker, nominal_condition, kw, match):
+    with pytest.raises(ValueError, match=match):
+        hj.trim(parker, nominal_condition, **kw)
+
+
+def test_vehicle_meta_fields_are_type_checked(parker_dict):
+    fields = {f.name: getattr(hj.presets.parker2007(), f.name) for f in hj.FIELDS}
+    with pytest.raises(TypeError, match="name must be a text"):
+        hj.Vehicle(**fields, name=3)
+    with pytest.raises(TypeError, match="mode_forces_scale_with_qbar must be True or False"):
+        hj.Vehicle(**fields, mode_forces_scale_with_qbar="no")
+    with pytest.raises(ValueError, match=r"'name' must be a str"):
+        hj.vehicle_from_dict(json.loads(json.dumps(parker_dict)) | {"name": 7})

@@ -636,17 +636,12 @@ def random_search(
     holds every sample in order (``best_cost`` is the running best).
 
     Raises ``TypeError``/``ValueError`` when ``n_samples`` or ``batch`` is not a positive integer,
-    and ``ValueError`` for a ``ranges`` name that is not a free gain."""
+    and ``ValueError`` for a ``ranges`` name that is not a gain of the space (ranges of gains
+    that are not free are allowed and unused, so one table serves any choice of free gains)."""
     n_samples = _count("n_samples", n_samples, 1)
     batch = _count("batch", batch, 1)
     if ranges is not None:
         problem.space._check(ranges, "range", "random_search")
-        not_free = [k for k in ranges if k not in problem.space.free]
-        if not_free:
-            raise ValueError(
-                f"random_search: ranges for {not_free}, which are not free gains of the space "
-                f"(free: {list(problem.space.free)}); they would not be sampled."
-            )
     samples = problem.space.sample(key, n_samples, ranges)
     arrays, static = eqx.partition(problem, eqx.is_array)
     hist = History()
