@@ -243,7 +243,9 @@ def test_unwritable_out_fails_before_tuning(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigint_mid_run_leaves_the_best_gains_so_far_and_a_second_writer_is_refused(tmp_path):
+def test_sigint_mid_run_leaves_the_best_gains_so_far_a_second_writer_is_refused_and_resume(
+    tmp_path,
+):
     out = tmp_path / "out"
     p = _run(out, "--steps", "100000", "--patience", "100000")
     try:
@@ -298,3 +300,28 @@ def test_sigint_mid_run_leaves_the_best_gains_so_far_and_a_second_writer_is_refu
     finally:
         os.close(fd)
     assert math.isfinite(report["cost_before"])
+    # --resume goes on from the checkpoint to --steps iterations in all, and completes the set
+    n = report["iterations"]
+    r = _run(out, "--steps", str(n + 2), "--patience", "100000", "--resume")
+    text, _ = r.communicate(timeout=400)
+    assert r.returncode == 0, text
+    done = json.loads((out / "done.json").read_text())
+    assert done["status"] == "complete" and "before_after.png" in done["files"]
+    again = json.loads((out / "report.json").read_text())
+    assert again["resumed"] is True and again["iterations"] == n + 2
+    assert again["cost_before"] == report["cost_before"]
+    assert again["cost_after"] <= report["cost_after"]
+    assert len(list(csv.DictReader((out / "history.csv").open()))) == n + 2
+
+
+def test_a_ctrl_c_inside_an_iterations_record_waits_for_its_end():
+    hold = sys.modules["hsvjax.tuning.optimize"]._hold_sigint
+    steps = []
+    with pytest.raises(KeyboardInterrupt):
+        with hold():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler has run by now: held, not raised
+            steps.append("recorded")
+        steps.append("not reached")
+    assert steps == ["recorded"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -255,7 +255,8 @@ def parse_args(argv=None):
     """The command line, every flag checked (argparse's one-line error and exit status 2)."""
     p = argparse.ArgumentParser(
         prog="optimize_gains.py",
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
         "--controller",
@@ -543,6 +544,13 @@ def run(args, out):
     interrupted = res.stopped == "interrupted"
     before = {k: np.asarray(v) for k, v in space.initial.items()}
     n_iter = len(res.history.evals)
+    if interrupted and not res.history.cost:
+        print(
+            f"\ninterrupted before the first evaluation: nothing to save; {args.out} is left as "
+            "it was.",
+            flush=True,
+        )
+        return 130
     if interrupted:
         print(
             f"\ninterrupted after {n_iter} iterations: writing the best gains so far "

@@ -22,7 +22,9 @@ import functools
 import json
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -472,7 +474,6 @@ def optimize(
             )
 
     done = i0  # gradient iterations recorded (the checkpoint's count)
-    n_random = len(hist.cost) - len(hist.evals)  # random starts at the head of the history
     try:
         for i in range(i0, steps if not interrupted else i0):
             k = jax.random.fold_in(key, i) if resample else key
@@ -491,41 +492,40 @@ def optimize(
             else:
                 out = _step(params, state, k, arrays, static, opt, mode)
             new_params, new_state, value, gnorm, bad, evals = out
-            value = float(value)
+            value, gnorm, bad = float(value), float(gnorm), int(bad)
+            evals = int(evals) + int(line_search and i == 0)
+            gains_now = _numpy_gains(problem.space.gains(params))
             dt = time.perf_counter() - t0
-            if initial_cost is None:
-                initial_cost = value
-                if starts == 0 and not math.isfinite(initial_gains_cost):
-                    initial_gains_cost = value
-                if not math.isfinite(value):
-                    raise FloatingPointError(
-                        "the objective is not finite at the starting gains; check the "
-                        "initial gains and the scenario (a departure should give a "
-                        "finite penalty)."
-                    )
-            # one iteration is recorded whole, or not at all (an interrupt between two of these
-            # lines would leave the history and the best gains out of step)
-            n_bad += int(bad)
-            hist.cost.append(value)
-            hist.grad_norm.append(float(gnorm))
-            hist.gains.append(_numpy_gains(problem.space.gains(params)))
-            hist.wall.append(dt)
-            hist.evals.append(int(evals) + int(line_search and i == 0))
-            finite = math.isfinite(value)
-            significant = finite and (
-                not math.isfinite(best[0]) or value < best[0] - rel_tol * abs(best[0])
-            )
-            if finite and value < best[0]:
-                best = (value, params)
-            since_best = 0 if significant else since_best + 1
-            hist.best_cost.append(min(best[0], pre_cost))
-            params, state = new_params, new_state
-            done = i + 1
+            if initial_cost is None and not math.isfinite(value):
+                raise FloatingPointError(
+                    "the objective is not finite at the starting gains; check the "
+                    "initial gains and the scenario (a departure should give a "
+                    "finite penalty)."
+                )
+            with _hold_sigint():  # one iteration is recorded whole (a Ctrl-C waits for it)
+                if initial_cost is None:
+                    initial_cost = value
+                    if starts == 0 and not math.isfinite(initial_gains_cost):
+                        initial_gains_cost = value
+                n_bad += bad
+                hist.cost.append(value)
+                hist.grad_norm.append(gnorm)
+                hist.gains.append(gains_now)
+                hist.wall.append(dt)
+                hist.evals.append(evals)
+                finite = math.isfinite(value)
+                significant = finite and (
+                    not math.isfinite(best[0]) or value < best[0] - rel_tol * abs(best[0])
+                )
+                if finite and value < best[0]:
+                    best = (value, params)
+                since_best = 0 if significant else since_best + 1
+                hist.best_cost.append(min(best[0], pre_cost))
+                params, state = new_params, new_state
+                done = i + 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(
-                    cost=f"{value:.4g}", best=f"{best[0]:.4g}", gnorm=f"{float(gnorm):.2g}"
-                )
+                bar.set_postfix(cost=f"{value:.4g}", best=f"{best[0]:.4g}", gnorm=f"{gnorm:.2g}")
             if checkpoint is not None and (done - i0) % checkpoint_every == 0:
                 save(done)
             if since_best >= patience:
@@ -536,7 +536,6 @@ def optimize(
                 break
     except KeyboardInterrupt:
         interrupted = True
-        _trim_history(hist, n_random)
         if not interruptible:
             save(done)
             raise
@@ -563,14 +562,25 @@ def optimize(
     )
 
 
-def _trim_history(hist: History, n_random: int) -> None:
-    """Cut the lists of ``hist`` to the iterations recorded whole (an interrupt inside an
-    iteration's record); ``evals`` has no entries for the ``n_random`` random starts."""
-    names = ("cost", "grad_norm", "gains", "wall", "best_cost")
-    n = min([len(getattr(hist, k)) for k in names] + [n_random + len(hist.evals)])
-    for k in names:
-        del getattr(hist, k)[n:]
-    del hist.evals[max(n - n_random, 0) :]
+@contextlib.contextmanager
+def _hold_sigint():
+    """Hold back SIGINT (Ctrl-C) inside the block and deliver it after (to the handler that was
+    there). Only in the main thread, where Python handles signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    try:
+        old = signal.signal(signal.SIGINT, lambda *a: got.append(a))
+    except (ValueError, OSError):  # e.g. an embedded interpreter without signal handling
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if got:
+            signal.raise_signal(signal.SIGINT)
 
 
 def _check_params(space: GainSpace, params) -> None:
