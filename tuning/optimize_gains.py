@@ -33,6 +33,7 @@ import math
 import os
 import shutil
 import signal
+import stat
 import sys
 import time
 
@@ -393,8 +394,11 @@ class OutputFolder:
     def __init__(self, path):
         self.path = os.path.abspath(path)
         os.makedirs(self.path, exist_ok=True)
-        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | os.O_NONBLOCK
         self._fd = os.open(os.path.join(self.path, ".lock"), flags, 0o644)
+        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+            os.close(self._fd)
+            raise OSError(errno.EINVAL, f"{self.path}/.lock is not a regular file")
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
