@@ -1,4 +1,4 @@
-"""Issue 13: bad input tried systematically across the public API. Every case gets a clear error
+"""Issues 13 and 31: bad input tried systematically across the public API. Every case gets a clear error
 (``ValueError`` naming what to change, or the documented exception) or a per-member flag — never a
 silent NaN in a statistic, lost files or a hang.
 
