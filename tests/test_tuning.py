@@ -274,7 +274,7 @@ def test_simulation_cost_gradient_matches_finite_differences(s2_short):
         fd = (float(loss({**p0, k: p0[k] + h})) - float(loss({**p0, k: p0[k] - h}))) / (2 * h)
         np.testing.assert_allclose(float(g[k]), fd, rtol=2e-3, atol=1e-7)
     terms = prob.objective.terms(prob.ctrl)
-    assert set(terms) == {"tracking", "effort", "saturation", "flex", "departure"}
+    assert set(terms) == {"tracking", "effort", "saturation", "excess", "flex", "departure"}
     np.testing.assert_allclose(sum(float(t) for t in terms.values()), float(v), rtol=1e-9)
 
 

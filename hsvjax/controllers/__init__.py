@@ -17,6 +17,7 @@ from .adaptive_backstepping import LinearAuxiliary as LinearAuxiliary
 from .adaptive_backstepping import LinearFilter as LinearFilter
 from .adaptive_backstepping import NoAuxiliary as NoAuxiliary
 from .adaptive_backstepping import TanhFilter as TanhFilter
+from .anti_windup import BackCalculation as BackCalculation
 from .base import Controller as Controller
 from .base import OpenLoop as OpenLoop
 from .base import measure as measure

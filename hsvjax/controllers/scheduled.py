@@ -33,6 +33,9 @@ linear envelope objective models the reference's extra path through ``K`` (
 from __future__ import annotations
 
 import abc
+import json
+import os
+import tempfile
 
 import equinox as eqx
 import jax
@@ -42,6 +45,7 @@ import numpy as np
 from .. import atmosphere
 from .._dynamics import STATE_FIELDS, Inputs, State
 from .._trim import FlightCondition, trim
+from .anti_windup import BackCalculation
 from .base import Controller
 from .hierarchical import Hierarchical, HierarchicalGains
 from .lqr import BRYSON_INPUT, BRYSON_STATE, LQI, _magnitude, lqi_gains
@@ -204,8 +208,14 @@ class ScheduledLQI(Controller):
     scheduling: AbstractScheduling
     interpolation: AbstractInterpolation
     operating_point: str = eqx.field(static=True, default="initial")
+    anti_windup: BackCalculation | None = None
 
     def __check_init__(self):
+        if self.anti_windup is not None and not isinstance(self.anti_windup, BackCalculation):
+            raise TypeError(
+                "ScheduledLQI: anti_windup must be hsvjax.controllers.BackCalculation(...) or None, "
+                f"got {self.anti_windup!r}."
+            )
         if self.operating_point not in ("initial", "reference"):
             raise ValueError(
                 f"ScheduledLQI: operating_point must be 'initial' or 'reference', got "
@@ -233,6 +243,7 @@ class ScheduledLQI(Controller):
         tracked=("V", "gamma"),
         inputs=("Phi_c", "delta_e_c"),
         operating_point: str = "initial",
+        anti_windup: BackCalculation | None = None,
     ):
         """Trim and linearize the design vehicle ``veh`` at each :class:`hsvjax.FlightCondition` of
         ``conditions`` and design an LQI at each (Bryson weights by default; ``Q``, ``R``, ``Qi``
@@ -240,7 +251,9 @@ class ScheduledLQI(Controller):
         ``scheduling`` default :class:`MachQbar`; ``interpolation`` default :class:`NormalizedRBF`.
         ``operating_point``: ``"initial"`` (deviations from the run's initial trim; on one point
         exactly the fixed :class:`LQI`) or ``"reference"`` (the tracked states' deviations from the
-        reference; recommended for flight across the envelope, module notes)."""
+        reference; recommended for flight across the envelope, module notes). ``anti_windup``: a
+        :class:`~hsvjax.controllers.BackCalculation` for the error integrators (default None:
+        none; :meth:`with_anti_windup` adds one later)."""
         conditions = list(conditions)
         if not conditions or not all(isinstance(c, FlightCondition) for c in conditions):
             raise ValueError(
@@ -280,7 +293,22 @@ class ScheduledLQI(Controller):
             scheduling=scheduling,
             interpolation=interpolation,
             operating_point=operating_point,
+            anti_windup=anti_windup,
         )
+
+    def with_anti_windup(self, gain, lower, upper) -> ScheduledLQI:
+        """The same schedule with :class:`~hsvjax.controllers.BackCalculation` anti-windup:
+        ``gain`` (1/s) and the command limits ``lower``, ``upper`` in the order of the controller's
+        inputs (e.g. ``(0.1, -rad(20))`` and ``(1.1, rad(20))`` for ``(Phi_c, delta_e_c)``)."""
+        aw = BackCalculation(gain=gain, lower=lower, upper=upper)
+        if aw.lower.shape[0] != len(self.base.input_names):
+            raise ValueError(
+                f"with_anti_windup: give one limit per command {self.base.input_names}; got "
+                f"{aw.lower.shape[0]}."
+            )
+        if not self.base.integral:
+            raise ValueError("with_anti_windup: this schedule has no error integrators.")
+        return eqx.tree_at(lambda c: c.anti_windup, self, aw, is_leaf=lambda x: x is None)
 
     def reference_selection(self) -> np.ndarray:
         """``E`` (n, p): which feedback state follows which tracked output's reference (all zero
@@ -322,6 +350,148 @@ class ScheduledLQI(Controller):
         w = self.interpolation.weights(self.points, self.scheduling(h, V))
         return jnp.tensordot(w, self.K, axes=1), jnp.tensordot(w, self.K_i, axes=1)
 
+    # ------------------------------------------------------------------------- save / load
+    def to_dict(self) -> dict:
+        """A JSON-ready description of the whole schedule (gains, design models, scheduling,
+        interpolation, anti-windup); :meth:`from_dict` rebuilds it exactly."""
+        arr = lambda a: np.asarray(a, dtype=float).tolist()
+        b = self.base
+        interp = self.interpolation
+        if isinstance(interp, NormalizedRBF):
+            interp_d = dict(kind="NormalizedRBF", width=float(interp.width))
+        elif isinstance(interp, Bilinear):
+            interp_d = dict(kind="Bilinear", grid1=arr(interp.grid1), grid2=arr(interp.grid2))
+        else:
+            raise TypeError(f"to_dict: cannot save interpolation {type(interp).__name__}.")
+        if type(self.scheduling) not in (MachQbar, MachAltitude):
+            raise TypeError(f"to_dict: cannot save scheduling {type(self.scheduling).__name__}.")
+        aw = self.anti_windup
+        from .. import __version__
+
+        return dict(
+            format="hsvjax.ScheduledLQI",
+            format_version=1,
+            hsvjax_version=__version__,
+            operating_point=self.operating_point,
+            scheduling=dict(
+                kind=type(self.scheduling).__name__,
+                centre=arr(self.scheduling.centre),
+                scale=arr(self.scheduling.scale),
+            ),
+            interpolation=interp_d,
+            points=arr(self.points),
+            K=arr(self.K),
+            K_i=arr(self.K_i),
+            A=arr(self.A),
+            B=arr(self.B),
+            C=arr(self.C),
+            base=dict(
+                K=arr(b.K),
+                K_i=arr(b.K_i),
+                x_trim=arr(b.x_trim),
+                u_trim=arr(b.u_trim),
+                u_hold=arr(b.u_hold),
+                state_names=list(b.state_names),
+                input_names=list(b.input_names),
+                tracked=list(b.tracked),
+                integral=bool(b.integral),
+            ),
+            anti_windup=None
+            if aw is None
+            else dict(
+                gain=float(aw.gain),
+                lower=arr(aw.lower),
+                upper=arr(aw.upper),
+                sharpness=float(aw.sharpness),
+            ),
+        )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ScheduledLQI:
+        """The schedule described by ``d`` (from :meth:`to_dict`)."""
+        if not isinstance(d, dict) or d.get("format") != "hsvjax.ScheduledLQI":
+            raise ValueError(
+                "ScheduledLQI.from_dict: not a saved ScheduledLQI (no 'format': "
+                "'hsvjax.ScheduledLQI'); save one with ScheduledLQI.save."
+            )
+        if d.get("format_version") != 1:
+            raise ValueError(
+                f"ScheduledLQI.from_dict: format_version {d.get('format_version')!r} is not known "
+                "to this hsvjax (1 is); upgrade hsvjax."
+            )
+        a = lambda x: jnp.asarray(x, dtype=float)
+        sd = d["scheduling"]
+        kinds = {"MachQbar": MachQbar, "MachAltitude": MachAltitude}
+        if sd["kind"] not in kinds:
+            raise ValueError(f"ScheduledLQI.from_dict: unknown scheduling {sd['kind']!r}.")
+        scheduling = kinds[sd["kind"]](centre=sd["centre"], scale=sd["scale"])
+        idd = d["interpolation"]
+        if idd["kind"] == "NormalizedRBF":
+            interpolation = NormalizedRBF(width=float(idd["width"]))
+        elif idd["kind"] == "Bilinear":
+            interpolation = Bilinear(grid1=idd["grid1"], grid2=idd["grid2"])
+        else:
+            raise ValueError(f"ScheduledLQI.from_dict: unknown interpolation {idd['kind']!r}.")
+        bd = d["base"]
+        base = LQI(
+            K=a(bd["K"]),
+            K_i=a(bd["K_i"]),
+            x_trim=a(bd["x_trim"]),
+            u_trim=a(bd["u_trim"]),
+            u_hold=a(bd["u_hold"]),
+            state_names=tuple(bd["state_names"]),
+            input_names=tuple(bd["input_names"]),
+            tracked=tuple(bd["tracked"]),
+            integral=bool(bd["integral"]),
+        )
+        awd = d.get("anti_windup")
+        aw = (
+            None
+            if awd is None
+            else BackCalculation(
+                gain=awd["gain"],
+                lower=awd["lower"],
+                upper=awd["upper"],
+                sharpness=float(awd["sharpness"]),
+            )
+        )
+        return cls(
+            K=a(d["K"]),
+            K_i=a(d["K_i"]),
+            A=a(d["A"]),
+            B=a(d["B"]),
+            C=a(d["C"]),
+            points=a(d["points"]),
+            base=base,
+            scheduling=scheduling,
+            interpolation=interpolation,
+            operating_point=d["operating_point"],
+            anti_windup=aw,
+        )
+
+    def save(self, path) -> str:
+        """Write the schedule to the JSON file ``path`` (:meth:`to_dict`); returns the path."""
+        path = os.fspath(path)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.to_dict(), f)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> ScheduledLQI:
+        """The schedule saved by :meth:`save` in ``path``."""
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"ScheduledLQI.load: cannot read {os.fspath(path)!r}: {err}") from None
+        return cls.from_dict(d)
+
     # ------------------------------------------------------------------------- interface
     @property
     def measures(self):
@@ -359,6 +529,8 @@ class ScheduledLQI(Controller):
             u = u - K_i @ xc["z"]
             yt, rt = base._tracked_outputs(y, r)
             z_dot = yt - rt
+            if self.anti_windup is not None:
+                z_dot = z_dot + self.anti_windup.correction(K_i, u)
         else:
             z_dot = jnp.zeros(0)
         vals = dict(Phi=xc["u0"][0], delta_e=xc["u0"][1], delta_c=None)

@@ -106,7 +106,12 @@ class CostWeights(eqx.Module):
     (smoothly counted) share of time a command is beyond its limit. ``flex``: weight of the
     squared flexible-state deviations from trim, normalised by ``flex_scale``. ``departure``: cost
     per unit of the share of the run lost to a departure (and of a smooth barrier that starts
-    ``alpha_margin`` rad inside the angle-of-attack limits)."""
+    ``alpha_margin`` rad inside the angle-of-attack limits). ``excess``: weight of the time average
+    of the squared excess of each command beyond its limits, normalised by the limits' half range
+    (a smooth penalty that keeps a tuned law off its limits, where ``saturation`` only counts the
+    time there); the limits are ``excess_limits = ((Phi_min, delta_e_min), (Phi_max,
+    delta_e_max))`` (rad for the elevator) when given (e.g. an envelope's operating limits, tighter
+    than a plant's), else the plant's."""
 
     tracked: dict = eqx.field(
         static=True, default_factory=lambda: {"gamma": math.radians(1.0), "mach": 0.01}
@@ -117,6 +122,19 @@ class CostWeights(eqx.Module):
     flex_scale: float = 1.0
     departure: float = 10.0
     alpha_margin: float = math.radians(2.0)
+    excess: float = 0.0
+    excess_limits: tuple | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.excess_limits is not None:
+            lo, hi = (tuple(float(v) for v in b) for b in self.excess_limits)
+            if len(lo) != 2 or len(hi) != 2 or not all(a < b for a, b in zip(lo, hi)):
+                raise ValueError(
+                    "CostWeights: excess_limits must be ((Phi_min, delta_e_min), (Phi_max, "
+                    f"delta_e_max)) with each minimum below its maximum; got {self.excess_limits}."
+                )
+        if not self.excess >= 0:
+            raise ValueError(f"CostWeights: excess must be >= 0, got {self.excess}.")
 
 
 def _default_weights(scenario) -> CostWeights:
@@ -206,6 +224,15 @@ class SimulationCost(eqx.Module):
             (jnp.abs(u.delta_e - de_mid) / de_span - 1.0) / sat_w
         ) + jax.nn.sigmoid((jnp.abs(u.Phi - ph_mid) / ph_span - 1.0) / sat_w)
         saturation = w.saturation * _time_mean(ts, jnp.where(valid, over, 0.0))
+        if w.excess_limits is None:
+            lo_ph, lo_de, hi_ph, hi_de = veh.Phi_min, veh.de_min, veh.Phi_max, veh.de_max
+        else:
+            (lo_ph, lo_de), (hi_ph, hi_de) = w.excess_limits
+        sq = lambda u, lo, hi: (
+            (jax.nn.relu(u - hi) ** 2 + jax.nn.relu(lo - u) ** 2) / (0.5 * (hi - lo)) ** 2
+        )
+        ex = sq(u.Phi, lo_ph, hi_ph) + sq(u.delta_e, lo_de, hi_de)
+        excess = w.excess * _time_mean(ts, jnp.where(valid, ex, 0.0))
         d_eta = (x.eta - x.eta[0]) / w.flex_scale
         flex = w.flex * _time_mean(ts, jnp.where(valid, jnp.sum(d_eta**2, axis=-1), 0.0))
         a_lo, a_hi = veh.alpha_min + w.alpha_margin, veh.alpha_max - w.alpha_margin
@@ -214,7 +241,12 @@ class SimulationCost(eqx.Module):
         )
         departure = w.departure * _time_mean(ts, jnp.where(valid, barrier / w.alpha_margin, 1.0))
         return dict(
-            tracking=tracking, effort=effort, saturation=saturation, flex=flex, departure=departure
+            tracking=tracking,
+            effort=effort,
+            saturation=saturation,
+            excess=excess,
+            flex=flex,
+            departure=departure,
         )
 
     def terms(self, ctrl, veh) -> dict:

@@ -47,14 +47,21 @@ __all__ = [
 ]
 
 
-def scheduled_lqi_space(ctrl, *, states=("V",), bounds=(-2.0, 2.0), free=None) -> GainSpace:
+def scheduled_lqi_space(
+    ctrl, *, states=("V",), bounds=(-2.0, 2.0), free=None, anti_windup=None
+) -> GainSpace:
     """Per-design-point Riccati weights of a :class:`hsvjax.controllers.ScheduledLQI`: gains
     ``log10_Qi`` (P, p) on the error integrals, ``log10_R`` (P, m) on the commands and (if
     ``states`` is not empty) ``log10_Q`` (P, len(states)) on the named feedback states (fields such
     as ``"V"``, ``"alpha"``, ``"Q"``), each the log10 of a multiplier of the Bryson weight, within
     ``bounds`` (default a factor 100 either way). The other state weights stay Bryson. Free
     parameters: ``P (p + m + len(states))``, e.g. 1 point with ``states=()``: 4; 6 points: 30;
-    20 points: 100."""
+    20 points: 100.
+
+    ``anti_windup`` (optional, ``(lo, hi)``): also tune the back-calculation rate of the schedule's
+    :class:`~hsvjax.controllers.BackCalculation` (give the controller one first,
+    :meth:`~hsvjax.controllers.ScheduledLQI.with_anti_windup`), as the gain ``log10_aw``: the log10
+    of the rate in 1/s, within ``(lo, hi)`` (e.g. ``(-2, 2)``); one more free parameter."""
     from ..controllers.lqr import BRYSON_INTEGRAL, _field_of, bryson_weights
 
     base = ctrl.base
@@ -79,12 +86,33 @@ def scheduled_lqi_space(ctrl, *, states=("V",), bounds=(-2.0, 2.0), free=None) -
     if states:
         initial["log10_Q"] = jnp.zeros((P, len(states)))
     lo, hi = bounds
+    limits = {k: (lo, hi) for k in initial}
+    if anti_windup is not None:
+        if ctrl.anti_windup is None:
+            raise ValueError(
+                "scheduled_lqi_space: anti_windup bounds given, but the controller has no "
+                "anti-windup; add it with ctrl.with_anti_windup(gain, lower, upper) first."
+            )
+        a_lo, a_hi = (float(b) for b in anti_windup)
+        if not a_lo < a_hi:
+            raise ValueError(f"scheduled_lqi_space: anti_windup bounds {anti_windup} out of order.")
+        g_aw = float(ctrl.anti_windup.gain)
+        if not g_aw > 0:
+            raise ValueError(
+                "scheduled_lqi_space: the controller's anti-windup rate is 0; give it a positive "
+                "starting rate (1/s) to tune its log10."
+            )
+        initial["log10_aw"] = jnp.clip(jnp.log10(g_aw), a_lo, a_hi)
+        limits["log10_aw"] = (a_lo, a_hi)
 
     def apply(c, g):
         lq = g["log10_Q"] @ sel if states else jnp.zeros((P, n))
-        return c.with_weights(q0 * 10.0**lq, r0 * 10.0 ** g["log10_R"], qi0 * 10.0 ** g["log10_Qi"])
+        c = c.with_weights(q0 * 10.0**lq, r0 * 10.0 ** g["log10_R"], qi0 * 10.0 ** g["log10_Qi"])
+        if "log10_aw" in g:
+            c = eqx.tree_at(lambda c: c.anti_windup.gain, c, 10.0 ** g["log10_aw"])
+        return c
 
-    return GainSpace(initial, {k: (lo, hi) for k in initial}, apply, free)
+    return GainSpace(initial, limits, apply, free)
 
 
 def scheduled_hierarchical_space(ctrl, *, bounds: dict | None = None, free=None) -> GainSpace:
