@@ -407,6 +407,7 @@ def _check_compatible(veh, ctrl, scenario, max_steps, saturation):
                     f"{n}: design the controller on a vehicle of the plant's family (e.g. build "
                     "it from hj.presets.get(scenario.preset))."
                 )
+    _check_reference(scenario)
     inputs = getattr(ctrl, "input_names", None)
     if inputs is None:
         inputs = getattr(getattr(ctrl, "base", None), "input_names", None)
@@ -417,6 +418,24 @@ def _check_compatible(veh, ctrl, scenario, max_steps, saturation):
                 f"{name} commands the canard ({canard[0]}), but scenario {scenario.name!r} has no "
                 "independent canard input (canard_input=False): design it with inputs "
                 "('Phi', 'delta_e') or fly a scenario with canard_input=True."
+            )
+
+
+def _check_reference(scenario):
+    """ValueError naming the first NaN of a concrete reference (a traced one is not read). An
+    infinite entry may mean "never" (a step time), so only NaN is refused."""
+    ref = getattr(scenario, "reference", None)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(ref):
+        if not eqx.is_inexact_array_like(leaf):
+            continue
+        try:
+            values = np.asarray(leaf)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return
+        if np.any(np.isnan(values)):
+            raise ValueError(
+                f"scenario {scenario.name!r}: its reference {type(ref).__name__}"
+                f"{jax.tree_util.keystr(path)} contains NaN ({values}); give numbers."
             )
 
 

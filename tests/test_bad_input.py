@@ -745,3 +745,9 @@ def test_vehicle_meta_fields_are_type_checked(parker_dict):
         hj.Vehicle(**fields, mode_forces_scale_with_qbar="no")
     with pytest.raises(ValueError, match=r"'name' must be a str"):
         hj.vehicle_from_dict(json.loads(json.dumps(parker_dict)) | {"name": 7})
+
+
+def test_eager_nan_reference_is_refused_naming_the_field(parker, climb):
+    bad = eqx.tree_at(lambda s: s.reference.qbar, climb, jnp.asarray(jnp.nan))
+    with pytest.raises(ValueError, match=r"its reference ClimbProfile\.qbar contains NaN"):
+        hj.simulate(parker, _Gain(k=jnp.array([0.0, -0.1])), bad)
