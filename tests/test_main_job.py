@@ -218,6 +218,10 @@ def test_initial_gains_cost_belongs_to_the_initial_gains_with_random_starts():
 # ---- the job in a subprocess -------------------------------------------------------------------
 
 
+def _default_sigint():  # a test runner's worker may ignore SIGINT, and children inherit that
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _run(out, *flags, **kw):
     return subprocess.Popen(
         [sys.executable, str(SCRIPT), "--out", str(out), *TINY, *flags],
@@ -225,6 +229,7 @@ def _run(out, *flags, **kw):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        preexec_fn=_default_sigint,
         **kw,
     )
 
@@ -317,11 +322,15 @@ def test_sigint_mid_run_leaves_the_best_gains_so_far_a_second_writer_is_refused_
 def test_a_ctrl_c_inside_an_iterations_record_waits_for_its_end():
     hold = sys.modules["hsvjax.tuning.optimize"]._hold_sigint
     steps = []
-    with pytest.raises(KeyboardInterrupt):
-        with hold():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)  # the handler has run by now: held, not raised
-            steps.append("recorded")
-        steps.append("not reached")
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a plain program
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with hold():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # the handler has run by now: held, not raised
+                steps.append("recorded")
+            steps.append("not reached")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert steps == ["recorded"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
