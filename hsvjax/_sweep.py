@@ -5,22 +5,35 @@
 through the scenario, and writes the results to the folder ``path``:
 
 * ``manifest.json`` — what the sweep is (n, key data, chunk size, scenario, controller, vehicle,
-  model, outputs, solver options, fingerprints of every number involved). A call on an existing
-  folder whose manifest differs is refused with a ``ValueError`` naming the differences.
+  model, outputs, solver options, fingerprints of every number involved; of the controller its
+  arrays, its static structure and the source of its classes; a fingerprint of hsvjax's code and
+  the hsvjax/JAX/diffrax versions) and ``fingerprint``, a hash of all of it. A call on an existing
+  folder whose manifest differs — also when only the code or a version changed — is refused with
+  a ``ValueError`` naming the differences (``overwrite=True`` discards the old results).
 * ``nominal.npz`` — the nominal run (every input at its nominal value), for the ±5/10/20 % bands.
 * ``chunk_00000.npz``, ... — one file per chunk of ``chunk_size`` samples: ``index`` (sample
   numbers), ``params`` (``(m, k)``, columns ``param_names``), ``result`` (:class:`hsvjax.SimResult`
   code, 0 = successful), ``t_end`` (s), ``num_steps``, ``final_<var>`` (value at the end of the
   scenario; NaN where the run stopped early; :class:`SweepResult` sets it to NaN for every failed
   run, e.g. a failed trim) and ``traj_<var>`` (``(m, n_save)`` on the common grid ``ts``).
-  Each file is written to a temporary name and renamed (``os.replace``), so a killed sweep leaves
-  only whole chunks; a restart skips them and gives the same numbers as an uninterrupted run.
-  A chunk that cannot be read back (truncated copy, full disk) is renamed ``<name>.damaged-<time>``
-  (kept) and computed again; :func:`load_sweep` leaves it out with a warning (``damaged``).
-* ``.lock`` — held while a sweep writes the folder: a second sweep on the same folder is refused
-  with a ``RuntimeError`` naming the writer; a lock whose process no longer runs is taken over.
-  A folder of another format (``format`` in the manifest) or with a damaged manifest is refused
-  with a ``ValueError`` and left as it is.
+  Every chunk also carries the sweep's ``fingerprint`` and ``identity`` (the manifest's identity
+  entries as JSON), so a file copied in from another sweep is recognised: a sweep renames it
+  ``<name>.foreign-<time>`` (kept) and computes it again; :func:`load_sweep` refuses the folder
+  with a ``ValueError`` naming the file and what differs.
+  Each file is written to a temporary file (:mod:`tempfile`, ``O_EXCL``, in the folder) and
+  renamed (``os.replace``), so a killed sweep leaves only whole chunks; a restart skips them and
+  gives the same numbers as an uninterrupted run.
+  A chunk that cannot be read back (truncated copy, full disk, wrong shapes, not a regular file)
+  is renamed ``<name>.damaged-<time>`` (kept) and computed again; :func:`load_sweep` leaves it out
+  with a warning (``damaged``).
+* ``.lock`` — held (``fcntl.flock``) while a sweep writes the folder: a second sweep on the same
+  folder is refused with a ``RuntimeError`` naming the writer; a lock whose process no longer runs
+  is taken over, by one process only.
+  A folder of another format (``format`` in the manifest) or with a damaged manifest (unparsable,
+  nested too deeply, counts that do not add up, not a regular file) is refused with a
+  ``ValueError`` naming the file and left as it is. Only regular files are opened (a FIFO or a
+  symbolic link in place of a file is refused or set aside, never waited on or written through),
+  and the work of reading a folder is bounded by the files in it, whatever the manifest says.
 
 Every file is plain ``numpy.savez`` / JSON: ``np.load(path / "chunk_00000.npz")`` reads it without
 hsvjax. Units of the saved variables: angles in degrees, V in ft/s, h in ft, Q in deg/s, Mach and Φ
@@ -51,18 +64,23 @@ import numpy as np
 
 from ._simulate import simulate_ensemble
 from ._sweep_store import (
+    _CHUNK_NAME,
     _VARS,
     DEFAULT_TRAJECTORIES,
     VARIABLES,
     SweepResult,
+    _chunk_identity,
     _chunk_path,
     _compatible,
     _FolderLock,
     _key_data,
+    _leftover_temporaries,
     _load_manifest,
     _manifest,
+    _present_chunks,
     _read_chunk,
     _set_aside,
+    _suppress_oserror,
     _write_atomic,
 )
 from ._xla_flags import pool_size as _xla_pool_size
@@ -168,7 +186,9 @@ def sweep(
         n: number of samples. key: a ``jax.random.key`` (or raw uint32 key data); sample ``i`` is
             drawn from ``(key, i)`` alone.
         path: the results folder (created). An existing folder is resumed when its manifest
-            matches, else refused (``ValueError``); ``overwrite=True`` deletes its chunks first.
+            matches, else refused (``ValueError``), also when only the code changed (the
+            controller's classes, hsvjax, the JAX or diffrax version); ``overwrite=True`` deletes
+            its chunks first.
         chunk_size: samples per chunk (the unit of work, of memory and of a file). Memory is bounded
             by one chunk (a few hundred kB per sample) whatever ``n`` is.
         batch_size: members vmapped together inside a chunk (default ``min(chunk_size, 256)``).
@@ -284,50 +304,72 @@ def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, o
     veh, ctrl, scenario, model, key_data, n, chunk_size = args
     mpath = path / "manifest.json"
     n_chunks = manifest["n_chunks"]
-    if mpath.exists() and overwrite:
-        for p in list(path.glob("chunk_*.npz")) + [path / "nominal.npz", mpath]:
-            p.unlink(missing_ok=True)
-    if mpath.exists():
+    if overwrite and os.path.lexists(mpath):
+        for entry in os.scandir(path):
+            if _CHUNK_NAME.fullmatch(entry.name) or entry.name in ("nominal.npz", "manifest.json"):
+                with _suppress_oserror():
+                    os.unlink(entry.path)
+    if os.path.lexists(mpath):
         old = _load_manifest(path)
         diffs = _compatible(old, manifest)
         if diffs:
+            code = [d for d in diffs if d.startswith(("code.", "versions.", "controller.code"))]
             raise ValueError(
                 f"sweep: {path} already holds a different sweep, so it cannot be resumed "
                 "with these settings:\n  "
                 + "\n  ".join(diffs)
+                + (
+                    "\nThe code that computes the runs changed (controller classes, hsvjax or "
+                    "its JAX/diffrax versions): the new runs would not be comparable with the "
+                    "old ones."
+                    if code
+                    else ""
+                )
                 + "\nUse another path, or overwrite=True to discard the old results."
             )
         if old != manifest:  # result codes appended by a newer hsvjax: record them
             _write_atomic(mpath, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
     else:
         _write_atomic(mpath, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
-    for p in path.glob(".*.tmp-*"):  # leftovers of a killed write (the lock excludes live writers)
-        p.unlink(missing_ok=True)
+    for p in _leftover_temporaries(path):  # of killed writes (the lock excludes live writers)
+        with _suppress_oserror():
+            p.unlink()
+    ident = _chunk_identity(manifest)
 
     def save(c, out):
-        _write_atomic(_chunk_path(path, c), lambda f: np.savez(f, **out))
+        _write_atomic(_chunk_path(path, c), lambda f: np.savez(f, **out, **ident))
+
+    def check(file, rows, first=None):
+        """Set a damaged or foreign file aside (kept); True when it can be used."""
+        got = _read_chunk(file, rows, manifest, first)
+        if got.foreign:
+            _set_aside(
+                file,
+                "written by another sweep (" + "; ".join(got.foreign[:3]) + ")",
+                "foreign",
+            )
+        elif got.data is None:
+            _set_aside(file, f"damaged: {got.damaged}")
+        return got.data is not None
 
     nom = path / "nominal.npz"
-    if nom.exists() and _read_chunk(nom, 1, traj) is None:
-        _set_aside(nom)
-    if not nom.exists():
+    if not (os.path.lexists(nom) and check(nom, 1)):
         values = jnp.broadcast_to(model.nominal(), (chunk_size, len(model)))
         out = _simulate_rows(veh, ctrl, scenario, model, values, opts, traj)
         out = {k: np.asarray(v)[:1] for k, v in out.items()}
         out["params"] = np.asarray(values)[:1]
-        _write_atomic(nom, lambda f: np.savez(f, **out))
+        _write_atomic(nom, lambda f: np.savez(f, **out, **ident))
 
     rows = lambda c: min(chunk_size, n - c * chunk_size)
-    for c in range(
-        n_chunks
-    ):  # a damaged chunk (truncated copy, disk full) is kept aside and redone
-        file = _chunk_path(path, c)
-        if file.exists() and _read_chunk(file, rows(c), traj, c * chunk_size) is None:
-            _set_aside(file)
-    todo = [c for c in range(n_chunks) if not _chunk_path(path, c).exists()]
-    if max_chunks is not None:
-        todo = todo[: max(0, int(max_chunks))]
-    done = n - sum(rows(c) for c in range(n_chunks) if not _chunk_path(path, c).exists())
+    # a damaged chunk (truncated copy, disk full) or one of another sweep is kept aside and redone
+    present = {
+        c
+        for c, file in _present_chunks(path, n_chunks).items()
+        if check(file, rows(c), c * chunk_size)
+    }
+    missing = [c for c in range(n_chunks) if c not in present]
+    todo = missing if max_chunks is None else missing[: max(0, int(max_chunks))]
+    done = n - sum(rows(c) for c in missing)
     bar = None
     if progress and todo:
         from tqdm.auto import tqdm

@@ -1,15 +1,30 @@
-"""The on-disk format of a sweep folder: manifest (fingerprints of the inputs), atomic chunk files,
-the folder lock, damaged-file handling, and :class:`SweepResult` / :func:`load_sweep` to read it."""
+"""The on-disk format of a sweep folder: manifest (fingerprints of the inputs, the code and the
+versions), atomic chunk files that carry the sweep's fingerprint, the folder lock, damaged and
+foreign file handling, and :class:`SweepResult` / :func:`load_sweep` to read it.
+
+Everything read from the folder is distrusted: files are opened only when they are regular files
+(never through a symbolic link, never blocking on a FIFO), counts in the manifest are checked and
+bounded by the files present, parse errors become a ``ValueError`` naming the file, temporary
+files are created by :mod:`tempfile` (``O_EXCL``, unpredictable names) in the folder, and the lock
+is an ``fcntl.flock`` on ``.lock`` (one holder, whatever the race)."""
 
 from __future__ import annotations
 
+import dataclasses
+import errno
+import fcntl
+import functools
 import hashlib
+import io
 import json
 import os
 import pathlib
 import re
 import socket
+import stat
+import tempfile
 import time
+import types
 import warnings
 import zipfile
 
@@ -21,7 +36,7 @@ import numpy as np
 from . import atmosphere
 from ._simulate import SimResult
 
-FORMAT = "hsvjax-sweep/1"
+FORMAT = "hsvjax-sweep/2"
 RESULT_NAMES = tuple(SimResult._name_to_item)
 
 # The variables a sweep saves (final values, and trajectories on request): name -> (function of a
@@ -58,6 +73,160 @@ def _fingerprint(tree) -> str:
     return h.hexdigest()[:16]
 
 
+def _classes(tree, seen=None) -> set:
+    """The classes of every Module / dataclass node of a pytree (nested controllers, gains)."""
+    seen = set() if seen is None else seen
+    if isinstance(tree, (list, tuple)):
+        for x in tree:
+            _classes(x, seen)
+    elif isinstance(tree, dict):
+        for x in tree.values():
+            _classes(x, seen)
+    elif dataclasses.is_dataclass(tree) and not isinstance(tree, type):
+        if type(tree) not in seen:
+            seen.add(type(tree))
+        for f in dataclasses.fields(tree):
+            _classes(getattr(tree, f.name, None), seen)
+    return seen
+
+
+def _const_repr(c) -> str:
+    """repr of a code constant, the same in every process (sets: sorted, whatever the hash seed)."""
+    if isinstance(c, frozenset):
+        return "frozenset({" + ", ".join(sorted(_const_repr(x) for x in c)) + "})"
+    if isinstance(c, tuple):
+        return "(" + ", ".join(_const_repr(x) for x in c) + ",)"
+    return repr(c)
+
+
+def _code_text(code, out: list, funcs_seen: set, globals_: dict, module: str):
+    """The bytecode, names and constants of a code object (nested ones too), and those of the
+    module-level functions of the same module it calls (helpers edited with the class count)."""
+    out.append(code.co_code.hex())
+    out.append(repr((code.co_names, code.co_varnames, code.co_freevars)))
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            _code_text(c, out, funcs_seen, globals_, module)
+        else:
+            out.append(_const_repr(c))
+    for name in code.co_names:
+        g = globals_.get(name)
+        if isinstance(g, types.FunctionType) and g.__module__ == module and id(g) not in funcs_seen:
+            funcs_seen.add(id(g))
+            out.append(f"def {name}")
+            _code_text(g.__code__, out, funcs_seen, g.__globals__, module)
+
+
+def _class_code(cls) -> str:
+    """What a class computes with: the bytecode of its methods and properties (and of the
+    module-level helpers they call), its plain class attributes, for it and its bases outside
+    equinox/JAX/builtins. Bytecode, not source: a class redefined in a notebook or REPL under the
+    same name is told apart, whatever file its module name points to."""
+    out: list = []
+    seen: set = set()
+    for c in cls.__mro__:
+        mod = getattr(c, "__module__", "") or ""
+        if mod.split(".")[0] in ("builtins", "equinox", "jax", "abc", "typing"):
+            continue
+        out.append(f"class {mod}.{c.__qualname__}")
+        for name, v in sorted(vars(c).items()):
+            if isinstance(v, (staticmethod, classmethod)):
+                v = v.__func__
+            fns = [v.fget, v.fset, v.fdel] if isinstance(v, property) else [v]
+            for f in fns:
+                code = getattr(f, "__code__", None)
+                if isinstance(code, types.CodeType):
+                    out.append(f"{name}:")
+                    _code_text(code, out, seen, getattr(f, "__globals__", {}), mod)
+            if isinstance(v, (int, float, str, bool, tuple)) and not name.startswith("__"):
+                out.append(f"{name}={v!r}")
+    return "\n".join(out)
+
+
+def _controller_fingerprint(ctrl) -> dict:
+    """The controller's identity: its arrays, its static structure (classes, static fields,
+    layout) and the code of its classes, hashed separately so that a refusal can say which."""
+    leaves, treedef = jax.tree_util.tree_flatten(ctrl)
+    arrays = hashlib.sha256()
+    others = []  # leaves that are not numbers (functions, objects) belong to the structure
+    for x in leaves:
+        if eqx.is_array(x) or isinstance(x, (int, float, bool, complex, np.number)):
+            a = np.asarray(x)
+            arrays.update(f"{a.dtype}{a.shape}".encode())
+            arrays.update(np.ascontiguousarray(a).tobytes())
+        else:
+            others.append(re.sub(r" at 0x[0-9a-f]+", "", repr(x)))
+    structure = re.sub(r" at 0x[0-9a-f]+", "", str(treedef)) + "\n".join(others)
+    code = "\n".join(sorted(_class_code(c) for c in _classes(ctrl)))
+    return {
+        "type": type(ctrl).__name__,
+        "variant": str(getattr(ctrl, "variant", "")),
+        "arrays": arrays.hexdigest()[:16],
+        "structure": hashlib.sha256(structure.encode()).hexdigest()[:16],
+        "code": hashlib.sha256(code.encode()).hexdigest()[:16],
+    }
+
+
+# hsvjax modules whose code does not change what a sweep computes (reading, plotting, tuning)
+_NOT_IN_CODE_FINGERPRINT = ("_sweep_store.py", "stats.py", "plotting", "tuning", "studies")
+
+
+@functools.lru_cache(maxsize=1)
+def _package_code_fingerprint() -> str:
+    """sha256 of hsvjax's own Python sources (those that enter a run), read once per process."""
+    root = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        rel = f.relative_to(root)
+        if rel.parts[0] in _NOT_IN_CODE_FINGERPRINT:
+            continue
+        h.update(str(rel).encode() + b"\0")
+        try:
+            h.update(f.read_bytes())
+        except OSError:
+            h.update(b"<unreadable>")
+    return h.hexdigest()[:16]
+
+
+def _versions() -> dict:
+    import importlib.metadata
+
+    import diffrax
+
+    try:
+        hsvjax_version = importlib.metadata.version("hsvjax")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+        hsvjax_version = "unknown"
+    return {"hsvjax": hsvjax_version, "jax": jax.__version__, "diffrax": diffrax.__version__}
+
+
+# the manifest entries that make up a sweep's identity (its fingerprint); the others (format,
+# units, result codes) describe how to read the files
+IDENTITY = (
+    "n",
+    "chunk_size",
+    "key_data",
+    "key_impl",
+    "scenario",
+    "controller",
+    "vehicle",
+    "model",
+    "param_names",
+    "options",
+    "trajectories",
+    "code",
+    "versions",
+)
+
+
+def _identity(manifest) -> dict:
+    return {k: manifest.get(k) for k in IDENTITY}
+
+
+def _sweep_fingerprint(identity) -> str:
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
+
+
 def _key_data(key):
     key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
@@ -67,7 +236,7 @@ def _key_data(key):
 
 
 def _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj):
-    return {
+    m = {
         "format": FORMAT,
         "n": int(n),
         "chunk_size": int(chunk_size),
@@ -80,11 +249,7 @@ def _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opt
             "n_save": scenario.n_save,
             "fingerprint": _fingerprint(scenario),
         },
-        "controller": {
-            "type": type(ctrl).__name__,
-            "variant": str(getattr(ctrl, "variant", "")),
-            "fingerprint": _fingerprint(ctrl),
-        },
+        "controller": _controller_fingerprint(ctrl),
         "vehicle": {"name": veh.name, "fingerprint": _fingerprint(veh)},
         "model": dict(model.describe(), fingerprint=_fingerprint(model)),
         "param_names": list(model.names),
@@ -92,9 +257,13 @@ def _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opt
             k: (v if isinstance(v, (int, float, str, bool)) else repr(v)) for k, v in opts.items()
         },
         "trajectories": list(traj),
+        "code": {"hsvjax": _package_code_fingerprint()},
+        "versions": _versions(),
         "units": {k: u for k, (_, u) in _VARS.items()} | {"t_end": "s"},
         "result_codes": list(RESULT_NAMES),
     }
+    m["fingerprint"] = _sweep_fingerprint(_identity(m))
+    return m
 
 
 def _diff(old, new, prefix=""):
@@ -108,49 +277,205 @@ def _diff(old, new, prefix=""):
     return out
 
 
+# ---- distrustful file access ----------------------------------------------------------------------
+
+_MAX_MANIFEST_BYTES = 16 << 20  # a manifest is a few kB; refuse to read a huge one
+_MAX_LOCK_BYTES = 4096
+_MAX_SAMPLES_PER_RUN = 10**7  # n_save (time points per run) read from a manifest
+_CHUNK_NAME = re.compile(r"chunk_(\d{5,9})\.npz")
+
+
+class _NotRegular(ValueError):
+    """A path in a sweep folder that is not a regular file (FIFO, device, folder, symlink)."""
+
+
+def _kind(mode) -> str:
+    for test, name in (
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISDIR, "a folder"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISLNK, "a symbolic link"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _open_regular(path: pathlib.Path, flags=os.O_RDONLY, mode=0o644) -> int:
+    """``os.open`` that never follows a symbolic link nor blocks on a FIFO, and returns a
+    descriptor only for a regular file (``_NotRegular`` otherwise; FileNotFoundError as usual)."""
+    try:  # look before opening: opening a device or a FIFO can have effects of its own
+        before = os.lstat(path).st_mode
+    except FileNotFoundError:
+        if not flags & os.O_CREAT:
+            raise
+    else:
+        if not stat.S_ISREG(before):
+            raise _NotRegular(f"{path} is {_kind(before)}")
+    try:
+        fd = os.open(
+            path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), mode
+        )
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise _NotRegular(f"{path} is a symbolic link") from None
+        if err.errno in (errno.ENXIO, errno.EISDIR, errno.ENODEV):
+            raise _NotRegular(f"{path} is {_kind(os.lstat(path).st_mode)}") from None
+        raise
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise _NotRegular(f"{path} is {_kind(st.st_mode)}")
+    return fd
+
+
+def _read_regular(path: pathlib.Path, limit: int | None = None) -> bytes:
+    """The bytes of a regular file (at most ``limit``: ``ValueError`` beyond)."""
+    fd = _open_regular(path)
+    with os.fdopen(fd, "rb") as f:
+        data = f.read() if limit is None else f.read(limit + 1)
+    if limit is not None and len(data) > limit:
+        raise ValueError(f"{path} is larger than {limit} bytes")
+    return data
+
+
 def _write_atomic(path: pathlib.Path, writer):
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        writer(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write ``path`` through a temporary file that :mod:`tempfile` creates in the same folder
+    (``O_EXCL``, an unpredictable name: a link planted in advance is never written through), then
+    rename it over ``path`` (a rename replaces a link there, never its target)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer(f)
+            f.flush()
+            os.fchmod(f.fileno(), 0o644)
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with _suppress_oserror():
+            os.unlink(tmp)
+        raise
+
+
+class _suppress_oserror:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, err, tb):
+        return kind is not None and issubclass(kind, OSError)
+
+
+def _leftover_temporaries(path: pathlib.Path):
+    """Temporary files of killed writes (``.<name>.<random>.tmp``, and ``.<name>.tmp-<pid>`` of
+    earlier versions); the lock keeps live writers out while they are removed."""
+    for entry in os.scandir(path):
+        name = entry.name
+        if name.startswith(".") and (name.endswith(".tmp") or ".tmp-" in name):
+            yield pathlib.Path(entry.path)
 
 
 def _chunk_path(path, c):
     return path / f"chunk_{c:05d}.npz"
 
 
+def _present_chunks(path: pathlib.Path, n_chunks: int) -> dict:
+    """``{chunk number: path}`` of the chunk files in the folder (a listing: whatever
+    ``n_chunks`` says, the work is bounded by the files present)."""
+    found = {}
+    try:
+        entries = list(os.scandir(path))
+    except OSError:
+        return found
+    for entry in entries:
+        m = _CHUNK_NAME.fullmatch(entry.name)
+        if m and int(m.group(1)) < n_chunks and entry.name == f"chunk_{int(m.group(1)):05d}.npz":
+            found[int(m.group(1))] = pathlib.Path(entry.path)
+    return dict(sorted(found.items()))
+
+
 def _chunk_keys(traj):
     return (
-        {"index", "params", "result", "t_end", "num_steps"}
+        {"index", "params", "result", "t_end", "num_steps", "fingerprint"}
         | {"final_" + v for v in VARIABLES}
         | {"traj_" + v for v in traj}
     )
 
 
-def _read_chunk(file, rows, traj, first=None):
-    """The arrays of a chunk (or nominal) file, or None when it is unreadable, truncated or does
-    not hold ``rows`` rows of every expected array (sample numbers from ``first`` when given)."""
+@dataclasses.dataclass
+class _Chunk:
+    """What reading a chunk (or nominal) file gave: ``data`` (arrays), or why not: ``damaged``
+    (unreadable, truncated, wrong shapes, not a regular file) or ``foreign`` (the differences
+    between the identity the file carries and the manifest's)."""
+
+    data: dict | None = None
+    damaged: str = ""
+    foreign: list = dataclasses.field(default_factory=list)
+
+
+def _read_chunk(file, rows, manifest, first=None) -> _Chunk:
+    """Read a chunk (``first``: its first sample number) or the nominal file (``first=None``) and
+    check it: ``rows`` rows of every expected array, the trajectories on ``n_save`` points, the
+    sample numbers, and the sweep fingerprint it carries against the manifest's."""
+    traj = manifest["trajectories"]
     try:
-        with np.load(file) as z:
+        raw = _read_regular(file)
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile):  # truncated or not an npz
-        return None
+    except _NotRegular as err:
+        return _Chunk(damaged=str(err))
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        return _Chunk(damaged=f"unreadable or truncated ({type(err).__name__})")
     need = _chunk_keys(traj) - ({"index"} if first is None else set())
-    if not need <= set(d) or any(len(d[k]) != rows for k in need):
-        return None
+    missing = sorted(need - set(d))
+    if missing:
+        return _Chunk(damaged=f"no {', '.join(missing[:3])}")
+    fp = str(d["fingerprint"]) if d["fingerprint"].ndim == 0 else ""
+    if fp != manifest["fingerprint"]:
+        return _Chunk(foreign=_foreign_diffs(d, manifest))
+    k, n_save = len(manifest["param_names"]), manifest["scenario"]["n_save"]
+    shapes = {key: (rows,) for key in need if key not in ("fingerprint", "identity")}
+    shapes["params"] = (rows, k)
+    shapes |= {"traj_" + v: (rows, n_save) for v in traj}
+    bad = [key for key, shape in shapes.items() if d[key].shape != shape]
+    if bad:
+        return _Chunk(damaged=f"wrong shape of {', '.join(sorted(bad)[:3])}")
     if first is not None and not np.array_equal(d["index"], np.arange(first, first + rows)):
-        return None
-    return d
+        return _Chunk(damaged="sample numbers of another chunk")
+    return _Chunk(data=d)
 
 
-def _set_aside(file):
-    """Rename a damaged file to ``<name>.damaged-<time>`` (kept, never deleted) and say so."""
-    target = file.with_name(f"{file.name}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
+def _foreign_diffs(d, manifest) -> list:
+    """What differs between the identity a chunk carries and the manifest's."""
+    try:
+        theirs = json.loads(str(d["identity"])) if "identity" in d else None
+    except (ValueError, RecursionError):
+        theirs = None
+    if not isinstance(theirs, dict):
+        return ["the file carries no readable sweep identity (another hsvjax version?)"]
+    return _diff(theirs, _identity(manifest)) or ["fingerprint"]
+
+
+def _chunk_identity(manifest) -> dict:
+    """The arrays every chunk file carries: the sweep fingerprint and its identity (JSON)."""
+    return {
+        "fingerprint": np.array(manifest["fingerprint"]),
+        "identity": np.array(json.dumps(_identity(manifest), sort_keys=True)),
+    }
+
+
+def _set_aside(file, why, suffix="damaged"):
+    """Rename a damaged or foreign file to ``<name>.<suffix>-<time>`` (kept, never deleted) and
+    say so."""
+    target = file.with_name(f"{file.name}.{suffix}-{time.strftime('%Y%m%dT%H%M%S')}")
+    k = 1
+    while os.path.lexists(target):
+        target = file.with_name(f"{file.name}.{suffix}-{time.strftime('%Y%m%dT%H%M%S')}-{k}")
+        k += 1
     os.replace(file, target)
     warnings.warn(
-        f"sweep: {file} was unreadable or truncated; kept as {target.name} and computed again.",
+        f"sweep: {file} was {why}; kept as {target.name} and computed again.",
         stacklevel=3,
     )
 
@@ -166,11 +491,23 @@ def _compatible(old, new):
 
 
 class _FolderLock:
-    """``path/.lock`` held while a sweep writes the folder: a second writer is refused; a lock left
-    by a process that no longer runs (on this host) is taken over."""
+    """``path/.lock`` held while a sweep writes the folder, by ``fcntl.flock`` on that file: one
+    holder at a time, whatever the race (two processes that find a stale lock cannot both take
+    it). A second writer is refused; a lock file left by a process that no longer runs (on this
+    host) is taken over. A lock file written by a live process that holds no ``flock`` (an earlier
+    hsvjax) still refuses."""
 
     def __init__(self, path: pathlib.Path):
         self.file = path / ".lock"
+        self.fd = None
+
+    def _refuse(self, owner):
+        raise RuntimeError(
+            f"sweep: {self.file.parent} is being written by another sweep (process "
+            f"{owner.get('pid', '?')} on {owner.get('host', '?')} since {owner.get('since', '?')}). "
+            "Wait for it to finish (then call again to resume), or use another path. If no such "
+            f"process runs, delete {self.file}."
+        ) from None
 
     def __enter__(self):
         me = {
@@ -178,39 +515,65 @@ class _FolderLock:
             "host": socket.gethostname(),
             "since": time.strftime("%Y-%m-%d %H:%M:%S"),
         }
-        for _ in range(2):
+        for _ in range(100):  # retried only when the file was replaced while being locked
             try:
-                fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                try:
-                    owner = json.loads(self.file.read_text())
-                except (OSError, ValueError):
-                    owner = {}
-                if owner.get("host") == me["host"] and not _alive(owner.get("pid")):
-                    warnings.warn(
-                        f"sweep: taking over {self.file} left by process {owner.get('pid')}, "
-                        "which no longer runs.",
-                        stacklevel=3,
-                    )
-                    self.file.unlink(missing_ok=True)
-                    continue
-                raise RuntimeError(
-                    f"sweep: {self.file.parent} is being written by another sweep (process "
-                    f"{owner.get('pid', '?')} on {owner.get('host', '?')} since {owner.get('since', '?')}). "
-                    "Wait for it to finish (then call again to resume), or use another path. If no such "
-                    f"process runs, delete {self.file}."
+                fd = _open_regular(self.file, os.O_RDWR | os.O_CREAT)
+            except _NotRegular as err:
+                raise ValueError(
+                    f"sweep: {err}, not a lock file; remove it (a sweep folder holds regular "
+                    "files only)."
                 ) from None
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                owner = _owner(fd)
+                os.close(fd)
+                self._refuse(owner)
+            try:  # the file locked must still be the one at the path (not unlinked meanwhile)
+                same = os.stat(self.file, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            owner = _owner(fd)
+            if owner:
+                if owner.get("host") != me["host"] or (
+                    _alive(owner.get("pid")) and owner.get("pid") != me["pid"]
+                ):
+                    os.close(fd)
+                    self._refuse(owner)
+                warnings.warn(
+                    f"sweep: taking over {self.file} left by process {owner.get('pid')}, "
+                    "which no longer runs.",
+                    stacklevel=2,
+                )
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(me).encode(), 0)
+            self.fd = fd
             return self
         raise RuntimeError(f"sweep: could not take the lock {self.file}.")
 
     def __exit__(self, *exc):
-        self.file.unlink(missing_ok=True)
+        # unlinked while still locked: a process that opened it meanwhile sees another inode
+        with _suppress_oserror():
+            self.file.unlink()
+        os.close(self.fd)
+        self.fd = None
+
+
+def _owner(fd) -> dict:
+    """The JSON a lock file holds (``{}`` when empty or unreadable)."""
+    try:
+        data = os.pread(fd, _MAX_LOCK_BYTES, 0)
+        owner = json.loads(data) if data.strip() else {}
+    except (OSError, ValueError, RecursionError):
+        owner = {"pid": "?", "host": "?", "since": "? (unreadable lock file)"}
+    return owner if isinstance(owner, dict) else {}
 
 
 def _alive(pid) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
         return False
     try:
         os.kill(pid, 0)
@@ -218,21 +581,36 @@ def _alive(pid) -> bool:
         return False
     except PermissionError:
         return True
+    except (OverflowError, OSError):
+        return False
     return True
+
+
+def _damaged_manifest(mpath, why):
+    return ValueError(
+        f"sweep: {mpath} is damaged ({why}); the chunks cannot be interpreted without "
+        "it. Run the same sweep call with overwrite=True or another path."
+    )
 
 
 def _load_manifest(path: pathlib.Path) -> dict:
     mpath = path / "manifest.json"
     try:
-        with open(mpath) as f:
-            m = json.load(f)
+        raw = _read_regular(mpath, _MAX_MANIFEST_BYTES)
     except FileNotFoundError:
         raise ValueError(f"{path} is not a sweep folder (no manifest.json).") from None
+    except NotADirectoryError:
+        raise ValueError(f"{path} is not a sweep folder (not a folder).") from None
+    except _NotRegular as err:
+        raise _damaged_manifest(mpath, f"{str(err).replace(str(mpath) + ' ', '')}") from None
     except (OSError, ValueError) as err:
-        raise ValueError(
-            f"sweep: {mpath} is damaged ({err}); the chunks cannot be interpreted without "
-            "it. Run the same sweep call with overwrite=True or another path."
-        ) from None
+        raise _damaged_manifest(mpath, err) from None
+    try:
+        m = json.loads(raw.decode("utf-8"))
+    except RecursionError:
+        raise _damaged_manifest(mpath, "nested too deeply to parse") from None
+    except (UnicodeDecodeError, ValueError) as err:
+        raise _damaged_manifest(mpath, err) from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
         got = m.get("format", "no format tag") if isinstance(m, dict) else type(m).__name__
         raise ValueError(
@@ -240,7 +618,40 @@ def _load_manifest(path: pathlib.Path) -> dict:
             "(another hsvjax version or not a sweep folder). Load it with the version that "
             "wrote it, or use another path."
         )
+    _check_manifest(m, mpath)
     return m
+
+
+def _check_manifest(m, mpath):
+    """The entries a reader relies on, with types and bounds (a ValueError naming the file and
+    the entry otherwise). ``n_chunks`` is not trusted: readers use ``ceil(n / chunk_size)`` and
+    the chunk files present."""
+
+    def need(cond, what):
+        if not cond:
+            raise _damaged_manifest(mpath, what)
+
+    is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
+    for k in ("n", "chunk_size", "n_chunks"):
+        need(is_int(m.get(k)) and m[k] >= 1, f"{k!r} must be a positive integer")
+    sc = m.get("scenario")
+    need(isinstance(sc, dict), "no 'scenario' entry")
+    need(
+        is_int(sc.get("n_save")) and 1 <= sc["n_save"] <= _MAX_SAMPLES_PER_RUN,
+        f"'scenario.n_save' must be an integer in 1..{_MAX_SAMPLES_PER_RUN}",
+    )
+    dur = sc.get("duration")
+    need(
+        isinstance(dur, (int, float)) and not isinstance(dur, bool) and np.isfinite(dur),
+        "'scenario.duration' must be a finite number",
+    )
+    for k in ("param_names", "result_codes", "trajectories"):
+        v = m.get(k)
+        need(isinstance(v, list) and all(isinstance(x, str) for x in v), f"{k!r} must be names")
+    need(set(m["trajectories"]) <= set(VARIABLES), "unknown 'trajectories'")
+    need(isinstance(m.get("fingerprint"), str), "no sweep 'fingerprint'")
+    for k in ("controller", "model"):
+        need(isinstance(m.get(k), dict), f"no {k!r} entry")
 
 
 # ---- results ------------------------------------------------------------------------------------
@@ -273,17 +684,21 @@ class SweepResult:
         )
         self.ts = np.linspace(0.0, m["scenario"]["duration"], m["scenario"]["n_save"])
         parts, self.damaged = [], []
-        for c in range(m["n_chunks"]):
-            file = _chunk_path(self.path, c)
-            if file.exists():
-                start = c * m["chunk_size"]
-                d = _read_chunk(
-                    file, min(m["chunk_size"], m["n"] - start), m["trajectories"], start
+        n_chunks = -(-m["n"] // m["chunk_size"])  # not the manifest's n_chunks (a mere copy)
+        for c, file in _present_chunks(self.path, n_chunks).items():
+            start = c * m["chunk_size"]
+            got = _read_chunk(file, min(m["chunk_size"], m["n"] - start), m, start)
+            if got.foreign:
+                raise ValueError(
+                    f"load_sweep: {file} belongs to another sweep than {self.path / 'manifest.json'}"
+                    " describes:\n  " + "\n  ".join(got.foreign[:8]) + "\nMove it out of the "
+                    "folder, or call hsvjax.sweep with this folder's arguments: it sets such "
+                    "files aside and computes them again."
                 )
-                if d is None:
-                    self.damaged.append(file.name)
-                else:
-                    parts.append(d)
+            if got.data is None:
+                self.damaged.append(file.name)
+            else:
+                parts.append(got.data)
         if self.damaged:
             warnings.warn(
                 f"sweep: {len(self.damaged)} damaged chunk file(s) in {self.path} left out "
@@ -307,7 +722,14 @@ class SweepResult:
             v[~self.ok] = np.nan
         nom_path = self.path / "nominal.npz"
         self.nominal = None
-        d = _read_chunk(nom_path, 1, m["trajectories"]) if nom_path.exists() else None
+        got = _read_chunk(nom_path, 1, m) if os.path.lexists(nom_path) else _Chunk()
+        if got.foreign:
+            raise ValueError(
+                f"load_sweep: {nom_path} belongs to another sweep than the manifest describes:"
+                "\n  " + "\n  ".join(got.foreign[:8]) + "\nMove it out of the folder, or call "
+                "hsvjax.sweep with this folder's arguments to compute it again."
+            )
+        d = got.data
         if d is not None:
             self.nominal = {
                 "params": d["params"][0],

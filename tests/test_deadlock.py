@@ -1,4 +1,5 @@
-"""Issue 13: the batch trim + linearize + zeros pipeline under ``jit(vmap)`` must never hang.
+"""Issues 13 and 31: batch pipelines under ``jit(vmap)`` must never hang (trim + linearize + zeros;
+trim + Riccati + frequency responses).
 
 jaxlib 0.10 splits a large batched LAPACK call into chunks on XLA's CPU thread pool and blocks the
 calling pool thread; two such calls at once on a 2-core machine deadlocked about half the runs of
@@ -10,6 +11,7 @@ zeros to the batched calls they replace.
 
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -101,6 +103,160 @@ def test_batch_pipeline_does_not_hang(tmp_path):
         assert rc == 0, text[-2000:]
         # 7 finite zeros per member (MODEL.md section 4), after every call.
         assert text.splitlines()[-1] == f"calls done {7 * N_MEMBERS}", text[-2000:]
+
+
+# Issue 31: trim's Newton solve, the Riccati solver and the frequency responses (complex solves,
+# singular values) in one program, so that their LAPACK calls can run at the same time: LQR on the
+# rigid states (10 x 10 Hamiltonian), singular values at 32 frequencies, per member.
+SCRIPT_31 = textwrap.dedent("""
+    import sys, numpy as np, jax, jax.numpy as jnp, equinox as eqx
+    jax.config.update("jax_enable_x64", True)
+    if len(sys.argv) > 3:
+        jax.config.update("jax_compilation_cache_dir", sys.argv[3])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    import hsvjax as hj
+    base = hj.presets.parker2007()
+    cond = hj.FlightCondition(h=85_000.0, V=7702.0808, gamma=0.0)
+    scales = jnp.asarray(1 + 0.03 * np.random.default_rng(7).standard_normal((int(sys.argv[1]), 2)))
+    w = jnp.logspace(-2, 2, 32)
+
+    def one(s):
+        veh = eqx.tree_at(lambda v: (v.CL_alpha, v.CM_alpha), base,
+                          (base.CL_alpha * s[0], base.CM_alpha * s[1]))
+        lin = hj.linearize(veh, hj.trim(veh, cond, throw=False), outputs=("V", "gamma"))
+        K, _ = hj.lqr(lin.A[:5, :5], lin.B[:5], jnp.eye(5), jnp.eye(2))
+        sv = hj.singular_values(lin, w)
+        return jnp.sum(jnp.abs(K)), sv[:, 0]
+
+    f = jax.jit(jax.vmap(one))
+    for i in range(int(sys.argv[2])):
+        k, sv = jax.block_until_ready(f(scales))
+        print("call", i, flush=True)
+    print("calls done", int(np.sum(np.isfinite(k))), int(np.sum(np.isfinite(sv))), flush=True)
+""")
+N_RUNS_31, N_MEMBERS_31, N_CALLS_31 = 20, 1000, 6
+
+
+@pytest.mark.slow
+def test_trim_riccati_frequency_pipeline_does_not_hang(tmp_path):
+    """20 consecutive fresh processes of trim + LQR + singular values under ``jit(vmap)`` over
+    1000 vehicles, none of which may hang. Compiled once: the later runs load the program from a
+    private persistent cache (the hang is in running the program, not compiling it)."""
+    script = tmp_path / "pipeline31.py"
+    script.write_text(SCRIPT_31)
+    cache = tmp_path / "cache"
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    args = [sys.executable, str(script), str(N_MEMBERS_31), str(N_CALLS_31), str(cache)]
+    for run in range(N_RUNS_31):
+        out = _run_watched(args, env)
+        if out is None:
+            pytest.fail(
+                f"run {run + 1} of {N_RUNS_31} of the batch trim/Riccati/frequency pipeline hung "
+                f"(no output and no CPU time for {STALL_S:.0f} s); see hsvjax/_linalg.py"
+            )
+        rc, text = out
+        assert rc == 0, text[-2000:]
+        assert text.splitlines()[-1] == f"calls done {N_MEMBERS_31} {32 * N_MEMBERS_31}", text[
+            -2000:
+        ]
+
+
+_LAPACK_CALL = re.compile(r"custom_call @(lapack_\w+)\((.*?)\) .*?: \(([^)]*)\)")
+
+
+def _batched_lapack_calls(fn, *args):
+    """The LAPACK custom calls of ``jax.jit(fn)``'s lowered program whose first operand has more
+    than two axes (a batched call, which jaxlib may split onto the thread pool and block on)."""
+    text = jax.jit(fn).lower(*args).as_text()
+    calls = _LAPACK_CALL.findall(text)
+    assert calls, "no LAPACK call found: the pattern of the lowered text changed"
+    batched = []
+    for name, _, types in calls:
+        first = re.match(r"tensor<((?:\d+x)*)", types.strip())
+        dims = first.group(1).split("x")[:-1] if first else []
+        if len(dims) > 2:
+            batched.append(f"{name} on {types.strip()}")
+    return sorted(set(batched))
+
+
+def test_no_batched_lapack_call_in_trim_riccati_frequency(parker, nominal_condition):
+    """Under ``jit(vmap)`` every LAPACK call of trim (Newton steps and implicit derivative), the
+    Riccati solver and the frequency toolbox takes one matrix: read from the lowered program,
+    so it holds whatever the machine (a hang needs a loaded pool; this check does not)."""
+    scales = jnp.asarray(1 + 0.03 * np.random.default_rng(5).standard_normal((4, 2)))
+    w = jnp.logspace(-2, 2, 8)
+
+    def vehicle(s):
+        return eqx.tree_at(
+            lambda v: (v.CL_alpha, v.CM_alpha),
+            parker,
+            (parker.CL_alpha * s[0], parker.CM_alpha * s[1]),
+        )
+
+    def lin_of(s):
+        veh = vehicle(s)
+        return hj.linearize(veh, hj.trim(veh, nominal_condition, throw=False))
+
+    qbar_cond = hj.FlightCondition(mach=8.0, qbar=2000.0)
+    programs = {
+        "trim": lambda s: hj.trim(vehicle(s), nominal_condition, throw=False).x.alpha,
+        "trim (altitude solved)": lambda s: hj.trim(vehicle(s), qbar_cond, throw=False).x.h,
+        "trim gradient": jax.grad(
+            lambda s: hj.trim(vehicle(s), nominal_condition, throw=False).x.alpha
+        ),
+        "lqr": lambda s: hj.lqr(lin_of(s).A[:5, :5], lin_of(s).B[:5], jnp.eye(5), jnp.eye(2)),
+        "lqr gradient": jax.grad(
+            lambda s: jnp.sum(
+                hj.lqr(lin_of(s).A[:5, :5], lin_of(s).B[:5], jnp.eye(5), jnp.eye(2))[0]
+            )
+        ),
+        "frequency_response": lambda s: hj.frequency_response(lin_of(s), w).response,
+        "singular_values": lambda s: hj.singular_values(lin_of(s), w),
+        "feedback, loop_at_a_time": lambda s: hj.feedback(hj.loop_at_a_time(lin_of(s), 0)).A,
+        "stability_margins": lambda s: (
+            hj.stability_margins(hj.loop_at_a_time(lin_of(s), 0), w).gain_margin
+        ),
+    }
+    bad = {
+        name: calls
+        for name, f in programs.items()
+        if (calls := _batched_lapack_calls(jax.vmap(f), scales))
+    }
+    assert not bad, f"batched LAPACK calls under jit(vmap): {bad}; use hsvjax/_linalg.py"
+    # arrays with leading axes (no vmap around) reach LAPACK one matrix at a time too
+    batch = jax.vmap(lin_of)(scales)
+    assert not _batched_lapack_calls(lambda b: hj.singular_values(b, w), batch)
+    assert not _batched_lapack_calls(lambda b: hj.feedback(b).A, batch)
+
+
+def test_per_member_lu_gives_the_same_trim_as_lineax(parker, nominal_condition):
+    """Trim's Newton solve with hsvjax._linalg.LU gives bit-identical trims and gradients to
+    lineax's LU (the solver it replaces), under jit(vmap), for a given and a solved altitude."""
+    import lineax as lx
+
+    import hsvjax._trim as trim_module
+
+    scales = jnp.asarray(1 + 0.03 * np.random.default_rng(3).standard_normal((6,)))
+
+    def f(s, cond):
+        veh = eqx.tree_at(lambda v: v.CL_alpha, parker, parker.CL_alpha * s)
+        tp = trim_module._trim_core.__wrapped__(veh, cond, None, 1e-12, 1e-12, 64)
+        return tp.x.alpha, tp.u.Phi, tp.u.delta_e, tp.x.eta, tp.x.h
+
+    conds = (nominal_condition, hj.FlightCondition(mach=8.0, qbar=2000.0))
+    g = lambda s, cond: jax.grad(lambda s: f(s, cond)[0] + f(s, cond)[4] * 1e-5)(s)
+    run = lambda: [
+        jax.jit(jax.vmap(fn, in_axes=(0, None)))(scales, c) for c in conds for fn in (f, g)
+    ]
+    new = run()
+    saved = trim_module._linalg
+    trim_module._linalg = type("Plain", (), {"LU": lx.LU})
+    try:
+        old = run()
+    finally:
+        trim_module._linalg = saved
+    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_per_member_lapack_gives_the_same_zeros_as_batched(parker, nominal_condition):
