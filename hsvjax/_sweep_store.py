@@ -787,11 +787,12 @@ class SweepResult:
         return self.nominal["final"][base]
 
     def __repr__(self):
+        m = self.manifest
         return (
             f"SweepResult({str(self.path)!r}: {self.n_done}/{self.n} runs, {self.n_failed} failed, "
-            f"scenario {self.manifest['scenario']['name']}, controller "
-            f"{self.manifest['controller']['type']} {self.manifest['controller']['variant']}, "
-            f"model {self.manifest['model']['name']})"
+            f"scenario {m['scenario'].get('name', '?')}, controller "
+            f"{m['controller'].get('type', '?')} {m['controller'].get('variant', '')}, "
+            f"model {m['model'].get('name', '?')})"
         )
 
 

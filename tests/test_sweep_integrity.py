@@ -23,10 +23,12 @@ import textwrap
 import threading
 import time
 
+import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
 
 import hsvjax as hj
 from hsvjax.controllers.base import Controller
@@ -356,6 +358,47 @@ def test_symbolic_links_are_never_written_through(swept, setup, tmp_path, monkey
     assert (path / "x.bin").read_bytes() == b"1" and oct((path / "x.bin").stat().st_mode)[
         -3:
     ] == "644"
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-(10**20), 10**20) | st.floats() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+@settings(
+    max_examples=80,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(data=st.data())
+def test_any_manifest_edit_loads_or_is_refused_naming_the_file(swept, tmp_path, data):
+    """A manifest with any entry replaced by any JSON value (or deleted) loads or raises a
+    ValueError that names the file (or the folder): never another exception, never a hang."""
+    path = tmp_path / "fuzz"
+    if not path.exists():
+        shutil.copytree(swept.path, path)
+    m = json.loads((swept.path / "manifest.json").read_text())
+    key = data.draw(st.sampled_from(sorted(m)))
+    sub = data.draw(st.sampled_from([None] + (sorted(m[key]) if isinstance(m[key], dict) else [])))
+    edited = json.loads(json.dumps(m))
+    value = data.draw(_JSON | st.just("<delete>"))
+    target = edited if sub is None else edited[key]
+    name = key if sub is None else sub
+    if value == "<delete>":
+        del target[name]
+    else:
+        target[name] = value
+    (path / "manifest.json").write_text(json.dumps(edited))
+    try:
+        res = _finishes(lambda: hj.load_sweep(path), 30)
+    except ValueError as err:
+        assert str(path) in str(err)
+    else:
+        assert res.n_done <= N and repr(res)
 
 
 LOCK_SCRIPT = textwrap.dedent("""
