@@ -15,6 +15,13 @@ leaves its thread, so concurrency is harmless. Each member gets exactly the same
 before, so the numbers are unchanged. The derivatives are written with products only (the LAPACK
 factorisations are evaluated on the primal values), so forward and reverse mode work and add no
 batched LAPACK call of their own.
+
+Users: :func:`solve`, :func:`inv`, :func:`eigvals`, :func:`svdvals` (no derivative),
+:func:`singular_values` and :func:`lstsq` (differentiable), :data:`eig` (no derivative: for
+forward solves such as the Riccati solver's), :func:`linear_solve` (transposable in the
+right-hand side, for solves inside a ``custom_jvp`` rule), and :class:`LU`, a lineax solver for
+optimistix's Newton steps and implicit derivatives (trim). :func:`inv` and
+:func:`singular_values` also take arrays with leading axes (each matrix its own call).
 """
 
 from __future__ import annotations

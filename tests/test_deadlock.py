@@ -319,3 +319,47 @@ def test_per_member_lapack_derivatives_match_finite_differences():
         [np.sum(np.real(fp) * 2 * np.real(v)) for fp, v in [(fd[1], f(0.0)[1])]]
     ) + np.sum(fd[0])
     np.testing.assert_allclose(np.asarray(g), want, rtol=1e-6)
+
+
+def test_per_member_lapack_derivatives_of_lstsq_singular_values_lu():
+    """The derivative rules of the per-member least squares, singular values, inverse (leading
+    axes), transposable solve and lineax LU against central differences, forward and reverse."""
+    import lineax as lx
+
+    from hsvjax import _linalg
+
+    rng = np.random.default_rng(1)
+    tall = jnp.asarray(rng.standard_normal((6, 3)))
+    wide = jnp.asarray(rng.standard_normal((3, 5)))
+    cplx = jnp.asarray(rng.standard_normal((2, 4, 3)) + 1j * rng.standard_normal((2, 4, 3)))
+    sq = jnp.asarray(rng.standard_normal((2, 4, 4)) + 4 * np.eye(4))
+    b6, b3, b4 = (jnp.asarray(rng.standard_normal(k)) for k in (6, 3, 4))
+
+    def lu_solve(a, b):
+        op = lx.MatrixLinearOperator(a)
+        return lx.linear_solve(op, b, _linalg.LU()).value
+
+    fns = {
+        "lstsq (tall)": lambda t: _linalg.lstsq(tall + t * tall**2, b6 + t),
+        "lstsq (wide: minimum norm)": lambda t: _linalg.lstsq(wide + t * wide**2, b3 - t),
+        "singular_values": lambda t: _linalg.singular_values(cplx + t * cplx**2),
+        "inv": lambda t: _linalg.inv(sq + t * sq**2),
+        "linear_solve": lambda t: _linalg.linear_solve(sq[0] + t * sq[0] ** 2, b4 + t),
+        "LU (lineax)": lambda t: lu_solve(sq[1] + t * sq[1] ** 2, b4 - t),
+    }
+    h = 1e-6
+    for name, f in fns.items():
+        fd = (f(h) - f(-h)) / (2 * h)
+        _, fwd = jax.jvp(f, (0.0,), (1.0,))
+        np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-8, err_msg=name)
+        rev = jax.grad(lambda t: jnp.sum(jnp.real(f(t)) ** 2))(0.0)
+        want = np.sum(2 * np.real(np.asarray(f(0.0))) * np.real(np.asarray(fd)))
+        np.testing.assert_allclose(rev, want, rtol=1e-6, err_msg=name)
+    # the same values as the plain calls
+    np.testing.assert_array_equal(_linalg.lstsq(tall, b6), jnp.linalg.lstsq(tall, b6)[0])
+    np.testing.assert_array_equal(
+        _linalg.singular_values(cplx), jnp.linalg.svd(cplx, compute_uv=False)
+    )
+    np.testing.assert_array_equal(
+        lu_solve(sq[0], b4), lx.linear_solve(lx.MatrixLinearOperator(sq[0]), b4, lx.LU()).value
+    )
