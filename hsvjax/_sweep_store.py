@@ -19,6 +19,7 @@ import io
 import json
 import os
 import pathlib
+import platform
 import re
 import socket
 import stat
@@ -197,7 +198,13 @@ def _versions() -> dict:
         hsvjax_version = importlib.metadata.version("hsvjax")
     except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
         hsvjax_version = "unknown"
-    return {"hsvjax": hsvjax_version, "jax": jax.__version__, "diffrax": diffrax.__version__}
+    return {
+        "hsvjax": hsvjax_version,
+        "jax": jax.__version__,
+        "diffrax": diffrax.__version__,
+        # the controller's code is fingerprinted by its bytecode, which each Python version changes
+        "python": platform.python_version(),
+    }
 
 
 # the manifest entries that make up a sweep's identity (its fingerprint); the others (format,

@@ -56,6 +56,8 @@ def test_files_are_plain_npz_and_json(full):
     np.testing.assert_array_equal(d["index"], [8, 9])
     assert d["params"].shape == (2, 19) and d["traj_gamma"].shape == (2, 11)
     m = json.loads((full.path / "manifest.json").read_text())
+    # each chunk carries the sweep it belongs to (tests/test_sweep_integrity.py)
+    assert str(d["fingerprint"]) == m["fingerprint"] and json.loads(str(d["identity"]))["n"] == N
     assert (
         m["n"] == N
         and m["chunk_size"] == CHUNK

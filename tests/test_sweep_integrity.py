@@ -163,7 +163,7 @@ def _finishes(fn, timeout=60.0):
 def test_every_chunk_carries_the_sweep_identity(swept):
     m = json.loads((swept.path / "manifest.json").read_text())
     assert m["format"] == "hsvjax-sweep/2" and len(m["fingerprint"]) == 32
-    assert set(m["versions"]) == {"hsvjax", "jax", "diffrax"}
+    assert set(m["versions"]) == {"hsvjax", "jax", "diffrax", "python"}
     assert m["versions"]["jax"] == jax.__version__
     assert {"arrays", "structure", "code"} <= set(m["controller"])
     assert set(m["code"]) == {"hsvjax"}
