@@ -21,7 +21,7 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
+import warnings
 
 import hypothesis.strategies as st
 import jax
@@ -393,8 +393,14 @@ def test_any_manifest_edit_loads_or_is_refused_naming_the_file(swept, tmp_path, 
     else:
         target[name] = value
     (path / "manifest.json").write_text(json.dumps(edited))
+
+    def load():
+        with warnings.catch_warnings():  # damaged chunks (e.g. other param_names) warn
+            warnings.simplefilter("ignore")
+            return hj.load_sweep(path)
+
     try:
-        res = _finishes(lambda: hj.load_sweep(path), 30)
+        res = _finishes(load, 30)
     except ValueError as err:
         assert str(path) in str(err)
     else:
@@ -404,43 +410,52 @@ def test_any_manifest_edit_loads_or_is_refused_naming_the_file(swept, tmp_path, 
 LOCK_SCRIPT = textwrap.dedent("""
     import sys, time, warnings, pathlib
     from hsvjax._sweep_store import _FolderLock
-    path, start = pathlib.Path(sys.argv[1]), float(sys.argv[2])
-    while time.time() < start:
-        pass
+    path, go = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+    print("ready", flush=True)
+    while not go.exists():
+        time.sleep(0.0005)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with _FolderLock(path):
                 print("took", flush=True)
-                time.sleep(3.0)
+                time.sleep(2.0)
     except RuntimeError:
         print("refused", flush=True)
 """)
 
 
 def test_a_stale_lock_is_taken_over_by_one_process_only(tmp_path):
+    """Two processes find the lock of a process that no longer runs and try to take it over at
+    the same moment (both wait for a signal file after importing): one takes it, one is refused."""
     script = tmp_path / "lock.py"
     script.write_text(LOCK_SCRIPT)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    for attempt in range(3):
-        folder = tmp_path / f"f{attempt}"
+    for attempt in range(1):  # each attempt starts two Pythons that import hsvjax
+        folder, go = tmp_path / f"f{attempt}", tmp_path / f"go{attempt}"
         folder.mkdir()
         (folder / ".lock").write_text(
             json.dumps({"pid": dead.pid, "host": os.uname().nodename, "since": "then"})
         )
-        start = time.time() + 4.0  # both processes import first, then race
         procs = [
             subprocess.Popen(
-                [sys.executable, str(script), str(folder), str(start)],
+                [sys.executable, str(script), str(folder), str(go)],
                 env=env,
                 stdout=subprocess.PIPE,
                 text=True,
             )
             for _ in range(2)
         ]
-        outs = sorted(p.communicate(timeout=120)[0].strip() for p in procs)
+        try:
+            assert [p.stdout.readline().strip() for p in procs] == ["ready", "ready"]
+            go.touch()
+            outs = sorted(p.communicate(timeout=120)[0].strip() for p in procs)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
         assert outs == ["refused", "took"], outs
         assert not (folder / ".lock").exists()
 
