@@ -426,6 +426,8 @@ def _check_reference(scenario):
     infinite entry may mean "never" (a step time), so only NaN is refused."""
     ref = getattr(scenario, "reference", None)
     for path, leaf in jax.tree_util.tree_leaves_with_path(ref):
+        if isinstance(leaf, jax.core.Tracer):
+            return  # traced (under jit/vmap): not read here
         if not eqx.is_inexact_array_like(leaf):
             continue
         try:

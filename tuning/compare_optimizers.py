@@ -374,8 +374,33 @@ def main(argv=None):
     p.add_argument(
         "--no-cma", action="store_true", help="skip CMA-ES (when the cma package is missing)"
     )
-    p.add_argument("--out", default="out/compare_optimizers")
+    p.add_argument(
+        "--objective",
+        choices=("linear", "simulation"),
+        default="linear",
+        help="linear: the closed-form envelope objective at 4, 30, 100 parameters; simulation: "
+        "the nonlinear envelope runs (hj.tuning.envelope_objective) at 4 and 30 parameters",
+    )
+    p.add_argument("--sim-lr", type=float, default=0.05, help="simulation: Adam learning rate")
+    p.add_argument(
+        "--warm-steps",
+        type=int,
+        default=40,
+        help="simulation: L-BFGS steps of the linear warm start",
+    )
+    p.add_argument(
+        "--train-climb",
+        type=float,
+        default=100.0,
+        help="simulation: seconds of the climb in the training runs",
+    )
+    p.add_argument("--out", default=None, help="default out/compare_optimizers[_simulation]")
     args = p.parse_args(argv)
+    if args.out is None:
+        suffix = "" if args.objective == "linear" else "_simulation"
+        args.out = f"out/compare_optimizers{suffix}"
+    if args.objective == "simulation":
+        return simulation_main(args)
     if args.small:
         args.budget_scale, args.seeds = 0.3 * args.budget_scale, min(args.seeds, 2)
     if not args.no_cma:
@@ -397,6 +422,346 @@ def main(argv=None):
             f.write(table(results) + "\n")
         plot(results, os.path.join(args.out, "convergence.png"))
     print("\n" + table(results))
+    print(f"\nwrote {args.out}/results.json, table.md, convergence.png")
+    return 0
+
+
+# --------------------------------------------------------------------- the simulation objective
+#: budgets (evaluation equivalents) of the simulation comparison, by problem size
+SIM_BUDGET = {4: 600, 30: 3000}
+SIM_METHODS = ("adam", "cma-es", "random", "adam-warm", "cma-es-warm", "random-warm")
+SIM_LABELS = {
+    "adam": "Adam",
+    "cma-es": "CMA-ES",
+    "random": "random search",
+    "adam-warm": "Adam, linear warm start",
+    "cma-es-warm": "CMA-ES, linear warm start",
+    "random-warm": "random search, linear warm start",
+}
+#: budget fractions at which each method's best-so-far gains are validated
+FRACTIONS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
+
+
+class SimSetup:
+    """The simulation comparison: the envelope schedule (``hj.tuning.default_schedule``, its
+    anti-windup rate fixed at 1/s) at 1 design point (4 weights) or 6 (30 weights); training on
+    the envelope runs (the climb's first ``--train-climb`` s) over ``--ensemble`` vehicles per
+    seed; validation on the full runs, hard saturation, ``--held-out`` vehicles, as the same
+    objective with each run normalised by the starting schedule's hard-saturation error there."""
+
+    def __init__(self, args):
+        self.args = args
+        self.veh = hj.presets.parker2007()
+        self.model = hj.uncertainty.scale_model(rel=0.05)
+        self.train_runs = tu.envelope_runs(self.veh, climb_duration=args.train_climb)
+        self.runs = tu.envelope_runs(self.veh)
+        self.held = self.model.sample_vehicles(self.veh, jax.random.key(10_000), args.held_out)
+        self._ctrl, self._val = {}, {}
+
+    def ctrl(self, size):
+        if size not in self._ctrl:
+            pts = {4: ((9.0, 1500.0),), 30: tu.DESIGN_POINTS}
+            if size not in pts:
+                raise SystemExit(f"--objective simulation: sizes 4 and 30, not {size}.")
+            c = tu.default_schedule(self.veh, points=pts[size])
+            space = tu.scheduled_lqi_space(c, states=() if size == 4 else ("V",))
+            self._ctrl[size] = (c, space)
+        return self._ctrl[size]
+
+    def problem(self, size, seed):
+        c, space = self.ctrl(size)
+        train = self.model.sample_vehicles(
+            self.veh, jax.random.fold_in(jax.random.key(seed), 1), self.args.ensemble
+        )
+        scales = tu.run_scales(c, self.train_runs, train)
+        return tu.Problem(
+            space, c, tu.envelope_objective(self.train_runs, train, scales=scales)
+        ), train
+
+    def validated(self, size):
+        """The held-out problem (hard saturation, full runs); its objective is 1 per run at the
+        starting schedule."""
+        if size not in self._val:
+            c, space = self.ctrl(size)
+            scales = tu.run_scales(c, self.runs, self.held, saturation="hard")
+            obj = tu.envelope_objective(
+                self.runs, self.held, scales=scales, saturation="hard", max_steps=60_000
+            )
+            self._val[size] = tu.Problem(space, c, obj)
+        return self._val[size]
+
+
+def _local_random(prob, centre_gains, budget, seed, loss, width=1.0):
+    """Random search around ``centre_gains``: every free gain entry uniform within ``width`` (log10
+    units) of the centre, clipped inside its bounds; the centre itself is the first sample."""
+    rng = np.random.default_rng(1000 + seed)
+    space = prob.space
+    costs, best, gains = [], [], []
+    b = np.inf
+    t0 = time.perf_counter()
+    for i in range(budget):
+        g = {}
+        for k in space.free:
+            lo, hi = space.bounds[k]
+            c = np.asarray(centre_gains[k], dtype=float)
+            eps = 1e-6 * (hi - lo)
+            if i == 0:
+                g[k] = np.clip(c, lo + eps, hi - eps)
+            else:
+                g[k] = np.clip(c + rng.uniform(-width, width, c.shape), lo + eps, hi - eps)
+        f = float(loss(space.params(g)))
+        f = f if np.isfinite(f) else 1e6
+        costs.append(f)
+        b = min(b, f)
+        best.append(b)
+        gains.append(g)
+    return costs, best, gains, time.perf_counter() - t0
+
+
+def _cma_from(prob, x0_params, budget, seed, loss, sigma0):
+    """CMA-ES from the unconstrained parameters ``x0_params`` (costs, best, gains, wall)."""
+    import cma
+
+    names = prob.space.free
+    x0 = flat(x0_params, names)
+    es = cma.CMAEvolutionStrategy(
+        x0, sigma0, {"seed": seed + 1, "verbose": -9, "maxfevals": budget}
+    )
+    costs, best, gains = [], [], []
+    b = np.inf
+    t0 = time.perf_counter()
+    while len(costs) < budget and not es.stop():
+        xs = es.ask()
+        fs = []
+        for x in xs:
+            if len(costs) >= budget:
+                fs.append(np.inf)
+                continue
+            p = unflat(x, x0_params, names)
+            f = float(loss(p))
+            f = f if np.isfinite(f) else 1e6
+            fs.append(f)
+            costs.append(f)
+            b = min(b, f)
+            best.append(b)
+            gains.append({k: np.asarray(v) for k, v in prob.space.gains(p).items()})
+        es.tell(xs, fs)
+    return costs, best, gains, time.perf_counter() - t0
+
+
+def _best_gains_at(units, costs, gains, limit):
+    c = np.where(np.asarray(units) <= limit + 1e-9, np.asarray(costs), np.inf)
+    if not np.any(np.isfinite(c)):
+        return None
+    return gains[int(np.argmin(c))]
+
+
+def run_simulation_size(setup, size, args):
+    c, space = setup.ctrl(size)
+    prob0, _ = setup.problem(size, args.seed_offset)
+    n_par = sum(int(np.size(v)) for v in space.params().values())
+    gradient = tu.Reverse(checkpoints=tu.checkpoints_for(prob0, margin=2.0))
+    t = time.perf_counter()
+    t_eval, ratio = tu.gradient_cost_ratio(prob0, gradient=gradient, pairs=7)
+    budget = int(round(args.budget_scale * SIM_BUDGET[size]))
+    print(
+        f"\n== simulation objective, {n_par} parameters ({c.n_points} design points): one "
+        f"evaluation {1000 * t_eval:.0f} ms, one gradient {ratio:.2f} evaluations (measured in "
+        f"{time.perf_counter() - t:.0f} s with compilation); budget {budget} evaluations",
+        flush=True,
+    )
+    val = setup.validated(size)
+    val_arrays, val_static = eqx.partition(val, eqx.is_array)
+    val_j = eqx.filter_jit(lambda p, a: eqx.combine(a, val_static).loss(p))
+    validate = lambda g: float(val_j(space.params(g), val_arrays))
+    g0 = {k: np.asarray(v) for k, v in space.initial.items()}
+    v0 = validate(g0)
+    runs = []
+    for seed in range(args.seed_offset, args.seed_offset + args.seeds):
+        prob, train = setup.problem(size, seed)
+        arrays, static = eqx.partition(prob, eqx.is_array)
+        loss_j = eqx.filter_jit(lambda p, a: eqx.combine(a, static).loss(p))
+        loss = lambda p: loss_j(p, arrays)
+        row = dict(seed=seed, initial=float(loss(space.params())))
+        # the linear warm start, charged its wall time in evaluations of this objective
+        t = time.perf_counter()
+        lin_space = tu.scheduled_lqi_space(c, states=() if size == 4 else ("V",))
+        lin = tu.optimize(
+            tu.Problem(lin_space, c, tu.linear_warm_start_objective(c, train)),
+            optax.lbfgs(),
+            steps=args.warm_steps,
+            progress=False,
+            patience=10**6,
+            gradient=tu.Reverse(),
+        )
+        t_warm = time.perf_counter() - t
+        warm_charge = t_warm / t_eval
+        warm_gains = {**g0, **{k: np.asarray(v) for k, v in lin.gains.items() if k in g0}}
+        row["warm"] = dict(
+            wall=t_warm, charge=warm_charge, cost=float(loss(space.params(warm_gains)))
+        )
+        traces = {}
+        opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.sim_lr))
+        for name in SIM_METHODS:
+            warm = name.endswith("-warm")
+            offset = warm_charge if warm else 0.0
+            left = budget - offset
+            if left <= 0:
+                continue
+            start = warm_gains if warm else g0
+            if name.startswith("adam"):
+                steps = max(2, math.floor(left / ratio))
+                t = time.perf_counter()
+                res = tu.optimize(
+                    prob,
+                    opt,
+                    steps=steps,
+                    params=space.params(start),
+                    progress=False,
+                    patience=10**6,
+                    gradient=gradient,
+                )
+                wall = time.perf_counter() - t
+                u = offset + ratio * np.arange(1, len(res.history.cost) + 1, dtype=float)
+                costs, gl = np.asarray(res.history.cost), res.history.gains
+                bestc = np.asarray(res.history.best_cost)
+            elif name.startswith("cma"):
+                costs, bestc, gl, wall = _cma_from(
+                    prob, space.params(start), int(left), seed, loss, args.sigma0
+                )
+                u = offset + np.arange(1, len(costs) + 1, dtype=float)
+            else:
+                costs, bestc, gl, wall = _local_random(prob, start, int(left), seed, loss)
+                u = offset + np.arange(1, len(costs) + 1, dtype=float)
+            fr = {}
+            for f in FRACTIONS:
+                g = _best_gains_at(u, costs, gl, f * budget)
+                fr[str(f)] = dict(
+                    train=best_at(u, np.asarray(bestc), f * budget),
+                    validated=validate(g) if g is not None else float("nan"),
+                )
+            b = np.asarray(bestc)
+            late = best_at(u, b, 0.8 * budget)
+            traces[name] = dict(
+                units=u.tolist(),
+                best=b.tolist(),
+                wall=wall,
+                fractions=fr,
+                last_fifth_gain=float((late - b[-1]) / b[-1]) if np.isfinite(late) else None,
+                gains={
+                    k: np.asarray(v).tolist()
+                    for k, v in _best_gains_at(u, costs, gl, budget).items()
+                },
+            )
+            print(
+                f"  seed {seed} {SIM_LABELS[name]:32s} best {fr['1.0']['train']:.4f}, validated "
+                f"@20 % {fr['0.2']['validated']:.4f} @100 % {fr['1.0']['validated']:.4f} "
+                f"({wall:.0f} s)",
+                flush=True,
+            )
+        row["methods"] = traces
+        runs.append(row)
+    return dict(
+        size=size,
+        n_params=n_par,
+        n_points=c.n_points,
+        budget=budget,
+        ratio=ratio,
+        t_eval=t_eval,
+        checkpoints=gradient.checkpoints,
+        initial_validated=v0,
+        runs=runs,
+    )
+
+
+def simulation_table(results):
+    lines = [
+        "| parameters | method | best training @10 % / @100 % | validated @20 % | validated @100 % | "
+        "best improved over the last fifth | budget to reach CMA-ES's validated @100 % | wall (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        med = statistics.median
+        present = [m for m in SIM_METHODS if m in r["runs"][0]["methods"]]
+        ref = (
+            med(run["methods"]["cma-es"]["fractions"]["1.0"]["validated"] for run in r["runs"])
+            if "cma-es" in present
+            else None
+        )
+        for m in present:
+            ms = [run["methods"][m] for run in r["runs"]]
+            need = "—"
+            if ref is not None:
+                hits = []
+                for t in ms:
+                    ok = [float(f) for f in FRACTIONS if t["fractions"][str(f)]["validated"] <= ref]
+                    hits.append(min(ok) if ok else math.inf)
+                h = med(hits)
+                need = "never" if not math.isfinite(h) else f"{100 * h:.0f} %"
+            gain = [t["last_fifth_gain"] for t in ms if t["last_fifth_gain"] is not None]
+            lines.append(
+                f"| {r['n_params']} | {SIM_LABELS[m]} | "
+                f"{med(t['fractions']['0.1']['train'] for t in ms):.4f} / {med(t['fractions']['1.0']['train'] for t in ms):.4f} | "
+                f"{med(t['fractions']['0.2']['validated'] for t in ms):.4f} | "
+                f"{med(t['fractions']['1.0']['validated'] for t in ms):.4f} | "
+                f"{100 * med(gain):.1f} % | {need} | {med(t['wall'] for t in ms):.0f} |"
+            )
+        lines.append(
+            f"| {r['n_params']} | start (Bryson weights, anti-windup 1/s) | "
+            f"{med(run['initial'] for run in r['runs']):.4f} | | {r['initial_validated']:.4f} | | | |"
+        )
+    return "\n".join(lines)
+
+
+def simulation_plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = dict(zip(SIM_METHODS, ("C0", "C2", "C3", "C9", "C8", "C1")))
+    fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4.2), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        for m in SIM_METHODS:
+            if m not in r["runs"][0]["methods"]:
+                continue
+            rr = [(run["methods"][m]["units"], run["methods"][m]["best"]) for run in r["runs"]]
+            hj.plotting.budget_curve(ax, rr, r["budget"], color=colors[m], label=SIM_LABELS[m])
+        ax.axvline(0.2 * r["budget"], color="0.7", lw=0.8)
+        ax.set_title(f"nonlinear envelope runs, {r['n_params']} parameters")
+        ax.set_xlabel("budget used (objective-evaluation equivalents)")
+        ax.set_ylabel("best training cost so far")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def simulation_main(args):
+    if args.no_cma:
+        raise SystemExit(
+            "--objective simulation compares with CMA-ES: install cma (pip install cma)."
+        )
+    hj.enable_x64()
+    hj.enable_compilation_cache()
+    os.makedirs(args.out, exist_ok=True)
+    setup = SimSetup(args)
+    sizes = (
+        [int(s) for s in args.sizes.split(",")]
+        if args.sizes != ",".join(map(str, SIZES))
+        else [4, 30]
+    )
+    results = []
+    for size in sizes:
+        results.append(run_simulation_size(setup, size, args))
+        with open(os.path.join(args.out, "results.json"), "w") as f:
+            json.dump(results, f)
+        with open(os.path.join(args.out, "table.md"), "w") as f:
+            f.write(simulation_table(results) + "\n")
+        simulation_plot(results, os.path.join(args.out, "convergence.png"))
+    print("\n" + simulation_table(results))
     print(f"\nwrote {args.out}/results.json, table.md, convergence.png")
     return 0
 

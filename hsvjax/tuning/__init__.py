@@ -20,13 +20,17 @@ from .constrained import GoalResult as GoalResult
 from .constrained import tune as tune
 
 # --------------------------------------------------------------------------- tuning goals
+from .envelope import DESIGN_POINTS as DESIGN_POINTS
 from .envelope import ENVELOPE_POINTS as ENVELOPE_POINTS
+from .envelope import LINEAR_EVAL_POINTS as LINEAR_EVAL_POINTS
 from .envelope import OPERATING_LIMITS as OPERATING_LIMITS
 from .envelope import EnvelopeObjective as EnvelopeObjective
 from .envelope import EnvelopeValidation as EnvelopeValidation
+from .envelope import default_schedule as default_schedule
 from .envelope import envelope_objective as envelope_objective
 from .envelope import envelope_runs as envelope_runs
 from .envelope import gamma_step as gamma_step
+from .envelope import linear_warm_start_objective as linear_warm_start_objective
 from .envelope import normalised_rms as normalised_rms
 from .envelope import run_scales as run_scales
 from .envelope import speed_step as speed_step

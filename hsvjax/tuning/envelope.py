@@ -51,6 +51,10 @@ __all__ = [
     "EnvelopeValidation",
     "validate",
     "normalised_rms",
+    "DESIGN_POINTS",
+    "LINEAR_EVAL_POINTS",
+    "default_schedule",
+    "linear_warm_start_objective",
     "run_limits",
     "run_scales",
     "with_run_limits",
@@ -167,6 +171,58 @@ def envelope_runs(
     return runs
 
 
+#: (Mach, q-bar in psf) of the default schedule's six design points.
+DESIGN_POINTS = tuple((m, q) for m in (8.0, 9.0, 10.0) for q in (1000.0, 2000.0))
+
+#: (Mach, q-bar) of the linear warm start's evaluation points: between and beyond the design points.
+LINEAR_EVAL_POINTS = tuple((m, q) for m in (7.9, 9.0, 10.2) for q in (950.0, 1500.0, 2050.0))
+
+
+def default_schedule(veh: Vehicle, *, points=DESIGN_POINTS, anti_windup: float | None = 1.0):
+    """The envelope's default gain schedule on the design vehicle ``veh``: a
+    :class:`~hsvjax.controllers.ScheduledLQI` with Bryson weights at each (Mach, q-bar) of
+    ``points`` (default six: Mach 8, 9, 10 at 1000 and 2000 psf), scheduled on normalised (Mach,
+    q-bar) (centre Mach 9 and 1500 psf, scales 1 and 500 psf) with a normalised Gaussian radial
+    basis of width 0.5, the tracked states about the reference (``operating_point="reference"``)
+    and, unless ``anti_windup`` is None, back-calculation anti-windup at that rate (1/s) with the
+    :data:`OPERATING_LIMITS`."""
+    from ..controllers.scheduled import MachQbar, NormalizedRBF, ScheduledLQI
+
+    ctrl = ScheduledLQI.design(
+        veh,
+        [FlightCondition(mach=m, qbar=q) for m, q in points],
+        scheduling=MachQbar(centre=(9.0, 1500.0), scale=(1.0, 500.0)),
+        interpolation=NormalizedRBF(width=0.5),
+        operating_point="reference",
+    )
+    if anti_windup is None:
+        return ctrl
+    lo, hi = OPERATING_LIMITS
+    return ctrl.with_anti_windup(anti_windup, lo, hi)
+
+
+def linear_warm_start_objective(ctrl, vehicles: Vehicle, *, points=LINEAR_EVAL_POINTS):
+    """The cheap first stage of a multi-fidelity tuning: :func:`hsvjax.tuning.linear_envelope_objective`
+    at the (Mach, q-bar) ``points`` on ``vehicles``, with the actuator-limit term of a 100 ft/s
+    speed step (through the runs' 0.5 rad/s, 0.9 prefilter) and a 0.5 deg flight-path step against
+    the :data:`OPERATING_LIMITS` shrunk by 0.05 and 1 deg (:class:`~hsvjax.tuning.CommandLimits`,
+    weight 10). Linear algebra only; it does not model the anti-windup."""
+    from .schedules import CommandLimits, linear_envelope_objective
+
+    (phi_lo, de_lo), (phi_hi, de_hi) = OPERATING_LIMITS
+    limits = CommandLimits(
+        steps=(100.0, math.radians(0.5)),
+        omega=(0.5, 0.0),
+        zeta=(0.9, 0.0),
+        lower=(phi_lo, de_lo),
+        upper=(phi_hi, de_hi),
+        margin=(0.05, math.radians(1.0)),
+        weight=10.0,
+    )
+    conds = [FlightCondition(mach=m, qbar=q) for m, q in points]
+    return linear_envelope_objective(ctrl, vehicles, conds, limits=limits)
+
+
 def run_limits(scenario, veh: Vehicle):
     """``(lower, upper)`` (2,) each: the fuel-ratio and elevator limits of the plant ``veh`` in
     ``scenario`` (its own limits, or the scenario's where it sets them)."""
@@ -200,43 +256,100 @@ def with_run_limits(ctrl, limits):
     )
 
 
+class _RunCost(eqx.Module):
+    """The per-vehicle cost of one envelope run: the simulation's tracking term over
+    ``scale ** 2`` plus its other terms."""
+
+    sim: eqx.Module
+    scale: jax.Array
+
+    def __call__(self, ctrl, veh):
+        if not isinstance(self.sim, SimulationCost):  # a stand-in (tu.checkpoints_for's step count)
+            return self.sim(ctrl, veh)
+        t = self.sim.terms(ctrl, veh)
+        total = t["tracking"] / self.scale**2 + sum(v for k, v in t.items() if k != "tracking")
+        w = self.sim.weights
+        return jnp.where(jnp.isfinite(total), total, 2.0 * w.departure)
+
+    def terms(self, ctrl, veh):
+        t = dict(self.sim.terms(ctrl, veh))
+        t["tracking"] = t["tracking"] / self.scale**2
+        return t
+
+
+def _with_run(ens, scenario, scale):
+    """The ensemble ``ens`` of a :class:`_RunCost` with another scenario and scale."""
+    is_cost = lambda x: isinstance(x, SimulationCost)
+    ens = jax.tree_util.tree_map(
+        lambda x: dataclasses.replace(x, scenario=scenario) if is_cost(x) else x,
+        ens,
+        is_leaf=is_cost,
+    )
+    return eqx.tree_at(lambda e: e.cost.scale, ens, scale)
+
+
 class EnvelopeObjective(eqx.Module):
     """Several runs, each over the same ensemble of vehicles: ``objective(ctrl, key) =
-    over_runs([ensemble_r(ctrl_r) for r in runs])``, one compiled call (module notes). ``runs``: one
-    :class:`~hsvjax.tuning.Ensemble` of a :class:`~hsvjax.tuning.SimulationCost` per run;
-    ``names``: the runs' names; ``limits``: each run's actuator limits (:func:`run_limits`), given
-    to the controller's anti-windup for that run (``ctrl_r``, :func:`with_run_limits`). Build with
+    over_runs([cost_r(ctrl_r) for r in runs])`` in one compiled call (module notes), with
+    ``cost_r`` the risk over the vehicles of run ``r``'s cost and ``ctrl_r`` the controller with its
+    anti-windup at run ``r``'s actuator limits (:func:`with_run_limits`). Runs that differ only in
+    numbers (the flight condition, the reference's values, the scale: e.g. the same step at three
+    Mach numbers) are simulated together, vmapped, as one solver loop, which compiles once.
+
+    Fields: ``groups`` one :class:`~hsvjax.tuning.Ensemble` per group of alike runs (its
+    :class:`~hsvjax.tuning.SimulationCost` holds the group's first scenario); ``scenarios`` each
+    group's scenarios stacked (leading axis); ``scales`` (G,), ``lower`` / ``upper`` (G, 2) of each
+    group; ``index`` the runs' positions in the group order; ``names`` the runs' names. Build with
     :func:`envelope_objective`."""
 
-    runs: tuple
+    groups: tuple
+    scenarios: tuple
+    scales: tuple
+    lower: tuple
+    upper: tuple
+    index: tuple = eqx.field(static=True)
     names: tuple = eqx.field(static=True)
-    limits: tuple
     over_runs: AbstractRisk = Mean()
 
     def __check_init__(self):
-        if len(self.runs) != len(self.names) or not self.runs:
+        if len(self.index) != len(self.names) or not self.names:
             raise ValueError(
-                f"EnvelopeObjective: {len(self.runs)} runs and {len(self.names)} names; give one "
+                f"EnvelopeObjective: {len(self.index)} runs and {len(self.names)} names; give one "
                 "name per run and at least one run."
             )
 
+    def _each(self, fn):
+        """``fn(ensemble, ctrl_limits)`` over every run, vmapped within each group; results in
+        the runs' order (concatenated along the leading axis)."""
+        outs = []
+        for ens, sc, s, lo, hi in zip(
+            self.groups, self.scenarios, self.scales, self.lower, self.upper
+        ):
+            outs.append(
+                jax.vmap(lambda a, b, c, d: fn(_with_run(ens, a, b), (c, d)))(sc, s, lo, hi)
+            )
+        flat = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *outs)
+        order = np.argsort(np.asarray(self.index))
+        return jax.tree_util.tree_map(lambda a: a[order], flat)
+
     def per_run(self, ctrl, key=None):
-        """Each run's cost (risk over the vehicles), (R,)."""
-        return jnp.stack(
-            [e(with_run_limits(ctrl, lim), key) for e, lim in zip(self.runs, self.limits)]
-        )
+        """Each run's cost (risk over the vehicles), (R,), in the order of ``names``."""
+        return self._each(lambda e, lim: e(with_run_limits(ctrl, lim), key))
 
     def __call__(self, ctrl, key=None):
         return self.over_runs(self.per_run(ctrl, key))
 
     def terms(self, ctrl, key=None) -> dict:
-        """``{run name: {term: mean over the vehicles}}`` (the parts of each run's cost)."""
-        out = {}
-        for name, e, lim in zip(self.names, self.runs, self.limits):
+        """``{run name: {term: mean over the vehicles}}`` (the parts of each run's cost, the
+        tracking term divided by the run's scale squared)."""
+
+        def one(e, lim):
             c = with_run_limits(ctrl, lim)
             t = jax.vmap(lambda v: e.cost.terms(c, v))(e.members(key))
-            out[name] = {k: jnp.mean(v) for k, v in t.items()}
-        return out
+            return {k: jnp.mean(v) for k, v in t.items()}
+
+        t = self._each(one)
+        return {n: {k: v[i] for k, v in t.items()} for i, n in enumerate(self.names)}
 
 
 def envelope_objective(
@@ -244,7 +357,7 @@ def envelope_objective(
     vehicles: Vehicle,
     *,
     scales=None,
-    excess: float = 100.0,
+    excess: float = 10.0,
     excess_limits=OPERATING_LIMITS,
     effort: float = 0.01,
     departure: float = 10.0,
@@ -254,19 +367,22 @@ def envelope_objective(
     max_steps: int = 20_000,
     risk: AbstractRisk | None = None,
     over_runs: AbstractRisk | None = None,
+    vmap_alike: bool = False,
 ) -> EnvelopeObjective:
     """The simulation objective over the envelope runs ``runs`` (``{name: Scenario}``, e.g.
     :func:`envelope_runs`) on the training ``vehicles`` (a batch, leading axis).
 
     Per run and vehicle, a :class:`~hsvjax.tuning.SimulationCost` with: the squared speed and
-    flight-path errors normalised by 10 ft/s and 1 deg and by the run's ``scales[name]`` (default 1;
-    :func:`validate`'s ``normalised`` of the starting gains makes each run count alike); the
-    squared command excess beyond ``excess_limits`` (weight ``excess``, see
+    flight-path errors normalised by 10 ft/s and 1 deg, divided by the square of the run's
+    ``scales[name]`` (default 1; :func:`run_scales` of the starting gains makes each run count
+    alike); the squared command excess beyond ``excess_limits`` (weight ``excess``, see
     :class:`~hsvjax.tuning.CostWeights`); command effort (``effort``); the departure barrier and the
     share of a run lost to a departure (``departure``). No time-in-saturation count (the excess
     term replaces it). Simulated with ``saturation`` (``"smooth"`` for gradients) to ``max_steps``
     solver steps. ``risk`` aggregates each run over the vehicles, ``over_runs`` the runs (both
-    default :class:`~hsvjax.tuning.Mean`)."""
+    default :class:`~hsvjax.tuning.Mean`). ``vmap_alike``: simulate runs that differ only in
+    numbers together, vmapped (one solver loop to compile per kind of run; the members then step
+    together), or each on its own (a loop each: more to compile, each as fast as it can be)."""
     if not runs:
         raise ValueError("envelope_objective: give at least one run ({name: Scenario}).")
     scales = {} if scales is None else dict(scales)
@@ -275,29 +391,43 @@ def envelope_objective(
         raise ValueError(
             f"envelope_objective: scales for unknown runs {unknown}; the runs are {list(runs)}."
         )
-    ens, limits = [], []
+    w = CostWeights(
+        tracked=dict(ERROR_SCALES),
+        effort=effort,
+        saturation=0.0,
+        departure=departure,
+        excess=excess,
+        excess_limits=excess_limits,
+    )
     first = jax.tree_util.tree_map(lambda a: a[0], vehicles)
-    for name, sc in runs.items():
-        limits.append(run_limits(sc, first))
+    groups: dict = {}
+    for i, (name, sc) in enumerate(runs.items()):
         s = float(scales.get(name, 1.0))
         if not (math.isfinite(s) and s > 0):
             raise ValueError(f"envelope_objective: scale of run {name!r} must be > 0, got {s}.")
-        w = CostWeights(
-            tracked={"V": ERROR_SCALES["V"] * s, "gamma": ERROR_SCALES["gamma"] * s},
-            effort=effort,
-            saturation=0.0,
-            departure=departure,
-            excess=excess,
-            excess_limits=excess_limits,
-        )
+        key = jax.tree_util.tree_structure(sc) if vmap_alike else i
+        groups.setdefault(key, []).append((i, sc, s, run_limits(sc, first)))
+    ens, scs, ss, los, his, index = [], [], [], [], [], []
+    stack = lambda *xs: jnp.stack([jnp.asarray(x) for x in xs])
+    for members in groups.values():
+        sc0 = members[0][1]
         cost = SimulationCost(
-            sc, weights=w, saturation=saturation, rtol=rtol, atol=atol, max_steps=max_steps
+            sc0, weights=w, saturation=saturation, rtol=rtol, atol=atol, max_steps=max_steps
         )
-        ens.append(Ensemble(cost, vehicles, risk=risk))
+        ens.append(Ensemble(_RunCost(cost, jnp.asarray(1.0)), vehicles, risk=risk))
+        scs.append(jax.tree_util.tree_map(stack, *[m[1] for m in members]))
+        ss.append(jnp.asarray([m[2] for m in members]))
+        los.append(jnp.stack([m[3][0] for m in members]))
+        his.append(jnp.stack([m[3][1] for m in members]))
+        index.extend(m[0] for m in members)
     return EnvelopeObjective(
-        runs=tuple(ens),
+        groups=tuple(ens),
+        scenarios=tuple(scs),
+        scales=tuple(ss),
+        lower=tuple(los),
+        upper=tuple(his),
+        index=tuple(index),
         names=tuple(runs),
-        limits=tuple(limits),
         over_runs=Mean() if over_runs is None else over_runs,
     )
 

@@ -205,7 +205,7 @@ class SimulationCost(eqx.Module):
         for name, scale in w.tracked.items():
             y, r = outs[name]
             track = track + jnp.where(valid, ((y - r) / scale) ** 2, 0.0)
-        tracking = _time_mean(ts, track + fail)
+        tracking = _time_mean(ts, track)
         u = jax.tree_util.tree_map(m, res.u_cmd)
         de_span = 0.5 * (veh.de_max - veh.de_min)
         de_mid = 0.5 * (veh.de_max + veh.de_min)
@@ -239,7 +239,10 @@ class SimulationCost(eqx.Module):
         barrier = _softplus(x.alpha - a_hi, 0.2 * w.alpha_margin) + _softplus(
             a_lo - x.alpha, 0.2 * w.alpha_margin
         )
+        # the barrier, and the share of the run lost to a departure (counted twice: beside the
+        # barrier's 1 after the end, the share itself)
         departure = w.departure * _time_mean(ts, jnp.where(valid, barrier / w.alpha_margin, 1.0))
+        departure = departure + _time_mean(ts, fail)
         return dict(
             tracking=tracking,
             effort=effort,

@@ -1,0 +1,277 @@
+"""Tune the envelope gain schedule end to end: a cheap linear warm start, then gradients through the
+nonlinear runs it must fly, then validation on held-out vehicles with hard saturation.
+
+    python3 tuning/tune_schedule.py                    # 31 parameters, about 30 min on 2 cores
+    python3 tuning/tune_schedule.py --small            # a quick look (minutes)
+    python3 tuning/tune_schedule.py --no-warm-start    # the simulation stage from the Bryson weights
+
+The schedule: an LQI designed on the exact linearization at six (Mach, q-bar) design points of
+Parker et al. 2007's climb envelope (Mach 8, 9, 10 at 1000 and 2000 psf), interpolated by a
+normalised Gaussian radial basis, with back-calculation anti-windup on its error integrators
+(``hj.tuning.default_schedule``). Its parameters: per design point the log10 multipliers of the
+Bryson weights of the two error integrals, the two commands and the speed (30), and the log10 of the
+anti-windup rate (1).
+
+Stage 1 (``--linear-steps``): L-BFGS on the closed-form linear envelope objective with the actuator
+limits (``hj.tuning.linear_warm_start_objective``: no simulation, seconds). Stage 2 (``--steps``):
+Adam through the simulations of the envelope runs (``hj.tuning.envelope_runs``: the climb, and 0.5 deg
+flight-path and 100 ft/s speed steps at Mach 8, 9 and 10) on a training ensemble of vehicles (+-5 %
+on mass, inertia and the main aerodynamic coefficients), smooth saturation, a penalty on commands
+beyond the operating limits, the departure barrier, and each run's error normalised by the starting
+schedule's (``hj.tuning.envelope_objective``). Reverse-mode gradients with checkpoints sized to the
+runs. The climb is trained on its first ``--train-climb`` seconds.
+
+Validation flies every run in full, with hard saturation, on ``--held-out`` vehicles drawn from
+another key, for the Bryson schedule (no anti-windup; the untuned baseline), the starting schedule
+(Bryson weights with anti-windup), the schedule after stage 1 and after stage 2.
+
+Writes to ``--out`` (default ``out/tune_schedule``): ``schedule.json`` (the tuned controller:
+``hj.controllers.ScheduledLQI.load``), ``gains.json``, ``history.csv``, ``validation.json``,
+``convergence.png`` and ``validation.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    pos = lambda typ: lambda s: _positive(s, typ)
+    p.add_argument("--steps", type=pos(int), default=100, help="Adam steps through the simulations")
+    p.add_argument(
+        "--fixed-anti-windup",
+        action="store_true",
+        help="keep the anti-windup rate at 1/s (30 parameters instead of 31)",
+    )
+    p.add_argument("--lr", type=pos(float), default=0.05, help="Adam learning rate (log10 units)")
+    p.add_argument(
+        "--linear-steps", type=int, default=60, help="L-BFGS steps of the linear warm start"
+    )
+    p.add_argument(
+        "--no-warm-start", action="store_true", help="skip stage 1 (start from Bryson's weights)"
+    )
+    p.add_argument("--train", type=pos(int), default=3, help="training vehicles")
+    p.add_argument("--held-out", type=pos(int), default=6, help="held-out validation vehicles")
+    p.add_argument(
+        "--train-climb", type=pos(float), default=200.0, help="seconds of the climb in training"
+    )
+    p.add_argument("--key", type=int, default=1, help="key of the training ensemble")
+    p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
+    p.add_argument("--out", default="out/tune_schedule", help="output folder")
+    args = p.parse_args(argv)
+    if args.linear_steps < 0:
+        p.error(f"--linear-steps must be >= 0, got {args.linear_steps}")
+    return args
+
+
+def _positive(s, typ):
+    try:
+        v = typ(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a {typ.__name__}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be positive, got {s}")
+    return v
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    import hsvjax as hj
+
+    hj.prefer_compile_speed()  # compiling the gradient of the seven runs is most of the job
+    hj.prefer_single_thread()
+    hj.prefer_native_loops()
+    hj.enable_x64()
+    hj.enable_compilation_cache()
+    import jax
+    import numpy as np
+    import optax
+
+    from hsvjax import tuning as tu
+
+    t_all = time.perf_counter()
+    veh = hj.presets.parker2007()
+    model = hj.uncertainty.scale_model(rel=0.05)
+    n_train, n_held = (2, 2) if args.small else (args.train, args.held_out)
+    train = model.sample_vehicles(veh, jax.random.key(args.key), n_train)
+    held = model.sample_vehicles(veh, jax.random.key(10_000), n_held)
+    if args.small:
+        runs = tu.envelope_runs(
+            veh, points=tu.ENVELOPE_POINTS[1:], climb_duration=60.0, speed_duration=20.0
+        )
+        train_runs = runs
+        args.steps, args.linear_steps = min(args.steps, 6), min(args.linear_steps, 10)
+    else:
+        runs = tu.envelope_runs(veh)
+        train_runs = tu.envelope_runs(veh, climb_duration=args.train_climb)
+
+    bryson = tu.default_schedule(veh, anti_windup=None)
+    start = tu.default_schedule(veh)
+    space = tu.scheduled_lqi_space(
+        start, anti_windup=None if args.fixed_anti_windup else (-2.0, 2.0)
+    )
+    n_par = sum(int(np.size(v)) for v in space.params().values())
+    print(
+        f"schedule: {start.n_points} design points, {n_par} free parameters; "
+        f"{len(train_runs)} training runs x {n_train} vehicles, {len(runs)} validation runs x "
+        f"{n_held} held-out vehicles",
+        flush=True,
+    )
+
+    # the objective: each run's error normalised by the starting schedule's
+    t = time.perf_counter()
+    scales = tu.run_scales(start, train_runs, train)
+    obj = tu.envelope_objective(train_runs, train, scales=scales)
+    prob = tu.Problem(space, start, obj)
+    print(f"run scales (starting schedule, training vehicles): {time.perf_counter() - t:.0f} s")
+    for name, s in scales.items():
+        print(f"  {name:18s} {s:.3f}")
+    gradient = tu.Reverse(checkpoints=tu.checkpoints_for(prob, margin=2.0))
+    t = time.perf_counter()
+    t_eval, ratio = tu.gradient_cost_ratio(prob, gradient=gradient, pairs=5)
+    print(
+        f"one evaluation {1000 * t_eval:.0f} ms, one gradient {ratio:.2f} evaluations "
+        f"({gradient.checkpoints} checkpoints; compiled and timed in {time.perf_counter() - t:.0f} s)",
+        flush=True,
+    )
+
+    # stage 1: the linear warm start (weights only; the anti-windup rate stays)
+    params = space.params()
+    stage1 = dict(used=False, wall=0.0, evaluations=0.0)
+    if args.linear_steps and not args.no_warm_start:
+        t = time.perf_counter()
+        lin_space = tu.scheduled_lqi_space(start)
+        lin_obj = tu.linear_warm_start_objective(bryson, train)
+        lin = tu.optimize(
+            tu.Problem(lin_space, start, lin_obj),
+            optax.lbfgs(),
+            steps=args.linear_steps,
+            progress=True,
+            patience=10**6,
+            gradient=tu.Reverse(),
+        )
+        wall = time.perf_counter() - t
+        params = space.params({**space.initial, **{k: lin.gains[k] for k in lin_space.names}})
+        stage1 = dict(
+            used=True,
+            wall=wall,
+            evaluations=wall / t_eval,
+            linear_cost=(lin.initial_cost, lin.cost),
+            simulation_cost=tu.evaluate(prob, space.gains(params)),
+        )
+        print(
+            f"stage 1 (linear, L-BFGS): cost {lin.initial_cost:.4g} -> {lin.cost:.4g} in "
+            f"{wall:.0f} s = {stage1['evaluations']:.0f} simulation evaluations; simulation "
+            f"objective there {stage1['simulation_cost']:.4f}",
+            flush=True,
+        )
+
+    # stage 2: through the simulations
+    t = time.perf_counter()
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
+    res = tu.optimize(prob, opt, steps=args.steps, params=params, patience=10**6, gradient=gradient)
+    wall2 = time.perf_counter() - t
+    print(
+        f"stage 2 (simulation, Adam): cost {res.initial_cost:.4f} -> {res.cost:.4f} in "
+        f"{wall2:.0f} s ({res.n_evals} gradients = {res.n_evals * ratio:.0f} evaluations)",
+        flush=True,
+    )
+    tuned = res.ctrl
+    tuned.save(os.path.join(args.out, "schedule.json"))
+    res.save(args.out, space)
+
+    # validation: full runs, hard saturation, held-out vehicles
+    t = time.perf_counter()
+    rows = {"Bryson schedule": bryson, "Bryson + anti-windup (start)": start}
+    if stage1["used"]:
+        rows["after stage 1 (linear)"] = space.apply_fn(start, space.gains(params))
+    rows["after stage 2 (simulation)"] = tuned
+    val = {name: tu.validate(c, runs, held) for name, c in rows.items()}
+    print(
+        f"\nvalidation ({n_held} held-out vehicles, hard saturation): {time.perf_counter() - t:.0f} s"
+    )
+    base = val["Bryson schedule"]
+    for name, v in val.items():
+        print(f"\n{name}: {v.total_departures} departures")
+        print(v)
+        if name != "Bryson schedule":
+            r = v.ratio_to(base)
+            print("  normalised error / Bryson's:", " ".join(f"{x:.2f}" for x in r))
+    out = dict(
+        n_params=n_par,
+        steps=args.steps,
+        ratio=ratio,
+        t_eval=t_eval,
+        stage1=stage1,
+        stage2=dict(
+            wall=wall2,
+            initial=res.initial_cost,
+            best=res.cost,
+            evaluations=res.n_evals * ratio,
+        ),
+        scales=scales,
+        validation={k: v.as_dict() for k, v in val.items()},
+        wall=time.perf_counter() - t_all,
+    )
+    with open(os.path.join(args.out, "validation.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    _plots(args.out, res, val, runs)
+    print(
+        f"\ntotal {out['wall'] / 60:.1f} min; wrote {args.out}/schedule.json, gains.json, "
+        "history.csv, validation.json, convergence.png, validation.png"
+    )
+    return 0
+
+
+def _plots(out, res, val, runs):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(res.history.cost, lw=1, label="cost")
+    ax.plot(res.history.best_cost, lw=1.5, label="best so far")
+    ax.set_xlabel("Adam step (through the simulations)")
+    ax.set_ylabel("training objective")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "convergence.png"), dpi=110)
+    plt.close(fig)
+
+    names = list(runs)
+    fig, ax = plt.subplots(figsize=(10, 4))
+    w = 0.8 / len(val)
+    for i, (label, v) in enumerate(val.items()):
+        x = np.arange(len(names)) + (i - (len(val) - 1) / 2) * w
+        y = np.where(np.isfinite(v.normalised), v.normalised, 0.0)
+        bars = ax.bar(x, y, w, label=label)
+        for xb, dep, fin in zip(x, v.departures, np.isfinite(v.normalised)):
+            if dep:
+                ax.text(xb, 0.02, f"{dep}×", ha="center", va="bottom", fontsize=7, rotation=90)
+            if not fin:
+                bars[0].axes.plot(xb, 0.0, "kx")
+    ax.set_xticks(np.arange(len(names)), names, rotation=20, fontsize=8)
+    ax.set_ylabel("normalised RMS error (10 ft/s, 1° count 1)")
+    ax.set_title("held-out vehicles, hard saturation (× marks: every vehicle departs)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "validation.png"), dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
