@@ -310,7 +310,7 @@ def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, o
                 with _suppress_oserror():
                     os.unlink(entry.path)
     if os.path.lexists(mpath):
-        old = _load_manifest(path)
+        old = _load_manifest(path, own_fingerprint=False)  # the differences are named below
         diffs = _compatible(old, manifest)
         if diffs:
             code = [d for d in diffs if d.startswith(("code.", "versions.", "controller.code"))]

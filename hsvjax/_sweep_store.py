@@ -600,7 +600,10 @@ def _damaged_manifest(mpath, why):
     )
 
 
-def _load_manifest(path: pathlib.Path) -> dict:
+def _load_manifest(path: pathlib.Path, own_fingerprint: bool = True) -> dict:
+    """The manifest of a sweep folder, checked (``own_fingerprint``: also that its fingerprint is
+    that of its entries; a resuming sweep compares every entry with its own instead, to name the
+    differences)."""
     mpath = path / "manifest.json"
     try:
         raw = _read_regular(mpath, _MAX_MANIFEST_BYTES)
@@ -625,11 +628,11 @@ def _load_manifest(path: pathlib.Path) -> dict:
             "(another hsvjax version or not a sweep folder). Load it with the version that "
             "wrote it, or use another path."
         )
-    _check_manifest(m, mpath)
+    _check_manifest(m, mpath, own_fingerprint)
     return m
 
 
-def _check_manifest(m, mpath):
+def _check_manifest(m, mpath, own_fingerprint=True):
     """The entries a reader relies on, with types and bounds (a ValueError naming the file and
     the entry otherwise). ``n_chunks`` is not trusted: readers use ``ceil(n / chunk_size)`` and
     the chunk files present."""
@@ -659,6 +662,11 @@ def _check_manifest(m, mpath):
     need(isinstance(m.get("fingerprint"), str), "no sweep 'fingerprint'")
     for k in ("controller", "model"):
         need(isinstance(m.get(k), dict), f"no {k!r} entry")
+    if own_fingerprint:
+        need(
+            m["fingerprint"] == _sweep_fingerprint(_identity(m)),
+            "its 'fingerprint' does not match its entries: edited by hand?",
+        )
 
 
 # ---- results ------------------------------------------------------------------------------------

@@ -249,14 +249,22 @@ def test_resuming_across_a_version_or_hsvjax_code_change_is_refused(swept, setup
 def test_a_huge_chunk_count_is_bounded_by_the_files_present(swept, tmp_path):
     path = _copy(swept, tmp_path)
     m = json.loads((path / "manifest.json").read_text())
-    # consistent counts: a billion samples announced, eight on disk
-    (path / "manifest.json").write_text(json.dumps(m | {"n": 10**9 * CHUNK, "n_chunks": 10**9}))
-    res = _finishes(lambda: hj.load_sweep(path), 30)
-    assert res.n_done == N and not res.complete and res.n == 10**9 * CHUNK
-    # n_chunks alone: not trusted (the readers use ceil(n / chunk_size) and the files present)
+    # n_chunks is not trusted: the readers use ceil(n / chunk_size) and the files present
     (path / "manifest.json").write_text(json.dumps(m | {"n_chunks": 10**9}))
     res = _finishes(lambda: hj.load_sweep(path), 30)
     assert res.n_done == N and res.complete
+    # a billion samples announced, eight on disk: the manifest no longer matches its fingerprint
+    (path / "manifest.json").write_text(json.dumps(m | {"n": 10**9, "n_chunks": 10**9 // 4}))
+    with pytest.raises(ValueError, match="does not match its entries"):
+        _finishes(lambda: hj.load_sweep(path), 30)
+    # the same with a matching fingerprint: eight samples of a billion loaded
+    from hsvjax._sweep_store import _identity, _sweep_fingerprint
+
+    big = m | {"n": 10**9}
+    big["fingerprint"] = _sweep_fingerprint(_identity(big))
+    (path / "manifest.json").write_text(json.dumps(big))
+    with pytest.raises(ValueError, match=r"chunk_00000\.npz belongs to another sweep(.|\n)*n: 8"):
+        _finishes(lambda: hj.load_sweep(path), 30)
     for bad, match in [
         ({"n_chunks": 0}, "'n_chunks' must be a positive integer"),
         ({"n": -3}, "'n' must be a positive integer"),
