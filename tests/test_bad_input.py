@@ -363,13 +363,14 @@ def test_damaged_or_foreign_manifest_is_refused_and_nothing_is_deleted(
     for text, match in [
         ('{"format": "hsvjax-sweep/1", "n": 8', "damaged"),
         (json.dumps(m | {"format": "hsvjax-sweep/0"}), "format 'hsvjax-sweep/0'"),
-        (json.dumps(m | {"n": 9}), "different sweep"),
+        # a hand edit of one entry: the manifest's own fingerprint no longer matches (issue 31)
+        (json.dumps(m | {"n": 9}), "different sweep|does not match its entries"),
     ]:
         (path / "manifest.json").write_text(text)
         before = _files(path)
         with pytest.raises(ValueError, match=match):
             _sweep(sweep_setup, path)
-        if match != "different sweep":
+        if "different sweep" not in match:
             with pytest.raises(ValueError, match=match):
                 hj.load_sweep(path)
         assert _files(path) == before
