@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import atmosphere
+from . import _linalg, atmosphere
 from ._dynamics import Inputs, State, dynamics
 from ._vehicle import Vehicle, deg
 
@@ -214,11 +214,12 @@ def _resolve_condition(veh: Vehicle, cond: FlightCondition):
         h_guess = veh.h0 - veh.hs * jnp.log(2.0 * cond.qbar / (veh.rho0 * (980.0 * cond.mach) ** 2))
         sol = optx.root_find(
             fn,
-            optx.Newton(rtol=1e-13, atol=1e-13),
+            optx.Newton(rtol=1e-13, atol=1e-13, linear_solver=_linalg.LU()),
             h_guess / 1e4,
             (cond.mach, cond.qbar),
             throw=False,
             max_steps=50,
+            adjoint=optx.ImplicitAdjoint(linear_solver=_linalg.LU()),
         )
         h = sol.value * 1e4
         ok = sol.result == optx.RESULTS.successful
@@ -244,9 +245,14 @@ def _trim_core(veh, cond, delta_c, rtol, atol, max_steps):
     gamma = cond.gamma
     n = veh.omega.shape[-1]
     z0 = jnp.concatenate([jnp.array([0.03, 0.3, 0.2]), jnp.zeros(n)])
-    solver = optx.Newton(rtol=rtol, atol=atol)
+    # LU one member at a time under vmap, in the Newton steps and the implicit derivative
+    # (hsvjax/_linalg.py: batched LAPACK calls can deadlock XLA's CPU thread pool)
+    solver = optx.Newton(rtol=rtol, atol=atol, linear_solver=_linalg.LU())
     args = (veh, h, V, gamma, delta_c)
-    sol = optx.root_find(_residual, solver, z0, args, throw=False, max_steps=max_steps)
+    adjoint = optx.ImplicitAdjoint(linear_solver=_linalg.LU())
+    sol = optx.root_find(
+        _residual, solver, z0, args, throw=False, max_steps=max_steps, adjoint=adjoint
+    )
     z = sol.value
     res = jnp.max(jnp.abs(_residual(z, args)))
     alpha, Phi, de, eta = z[0], z[1], z[2], z[3:]
