@@ -169,7 +169,6 @@ def _batched_lapack_calls(fn, *args):
     than two axes (a batched call, which jaxlib may split onto the thread pool and block on)."""
     text = jax.jit(fn).lower(*args).as_text()
     calls = _LAPACK_CALL.findall(text)
-    assert calls, "no LAPACK call found: the pattern of the lowered text changed"
     batched = []
     for name, _, types in calls:
         first = re.match(r"tensor<((?:\d+x)*)", types.strip())
@@ -183,6 +182,8 @@ def test_no_batched_lapack_call_in_trim_riccati_frequency(parker, nominal_condit
     """Under ``jit(vmap)`` every LAPACK call of trim (Newton steps and implicit derivative), the
     Riccati solver and the frequency toolbox takes one matrix: read from the lowered program,
     so it holds whatever the machine (a hang needs a loaded pool; this check does not)."""
+    # the pattern finds a batched call where there is one (the lowered text's format)
+    assert _batched_lapack_calls(jnp.linalg.inv, jnp.ones((3, 4, 4)) + jnp.eye(4))
     scales = jnp.asarray(1 + 0.03 * np.random.default_rng(5).standard_normal((4, 2)))
     w = jnp.logspace(-2, 2, 8)
 
