@@ -1,5 +1,5 @@
-"""Helpers the benchmark scripts share: target marks, machine load, peak memory and the
-``--single-thread`` option."""
+"""Helpers the benchmark scripts share: target marks, machine load, peak memory, the XLA scheduler
+setting and the ``--single-thread`` option."""
 
 import os
 import resource
@@ -34,6 +34,16 @@ def maxrss_gb() -> tuple[float, float]:
 SINGLE_THREAD_HELP = (
     "call hj.prefer_single_thread() first: one XLA thread (default: XLA's thread pool)"
 )
+
+
+def sequential_scheduler() -> None:
+    """``hj.prefer_sequential_scheduler()``, as hsvjax's programs are meant to run, unless the
+    environment sets ``HSVJAX_XLA_DEFAULTS=0`` (to time XLA's own scheduler against it); call it
+    before the script's first computation (XLA reads its flags once)."""
+    if os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
+        import hsvjax as hj
+
+        hj.prefer_sequential_scheduler()
 
 
 def single_thread_from_argv() -> None:

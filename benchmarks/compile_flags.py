@@ -133,7 +133,11 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="loop_margin and s2_simulate, 1 repeat")
     p.add_argument("--child", choices=CASES, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(__file__))
+    import _common
+
     if args.child:
+        _common.sequential_scheduler()
         if os.environ.get("HSVJAX_BENCH_FAST_COMPILE") == "1":
             import hsvjax as hj
 
@@ -141,9 +145,6 @@ def main(argv=None):
                 raise SystemExit("prefer_compile_speed() did not apply on this jaxlib")
         print(json.dumps(_child(args.child)), flush=True)
         return
-    sys.path.insert(0, os.path.dirname(__file__))
-    import _common
-
     cases = args.cases or (QUICK if args.quick else CASES)
     repeat = args.repeat or (1 if args.quick else 2)
     print(f"XLA CPU kernel emitters, {repeat} alternating repeat(s); {_common.load()}", flush=True)

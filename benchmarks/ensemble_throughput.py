@@ -78,7 +78,8 @@ import sympy as sp  # noqa: E402  (its version is printed)
 
 import hsvjax as hj  # noqa: E402
 
-_common.single_thread_from_argv()  # before the first computation
+_common.sequential_scheduler()  # before the first computation
+_common.single_thread_from_argv()
 from hsvjax._dynamics import STATE_SCALES  # noqa: E402  (the scales hj.simulate divides by)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent

@@ -165,6 +165,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.xla_fusion_options and args.no_native_loops:
         p.error("--xla-fusion-options goes with the native loops: leave out --no-native-loops")
+    _common.sequential_scheduler()
     if not args.xla_threads:
         hj.prefer_single_thread()
     if args.xla_fusion_options:

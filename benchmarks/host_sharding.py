@@ -41,6 +41,7 @@ def main(argv=None):
     import hsvjax as hj
     from hsvjax.controllers import Hierarchical
 
+    _common.sequential_scheduler()
     hj.enable_x64()
     veh = hj.presets.get("three_mode")
     scenario = hj.scenarios.get("fpa_step")

@@ -48,7 +48,8 @@ from _common import mark  # noqa: E402
 
 import hsvjax as hj  # noqa: E402
 
-_common.single_thread_from_argv()  # before the first computation
+_common.sequential_scheduler()  # before the first computation
+_common.single_thread_from_argv()
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))

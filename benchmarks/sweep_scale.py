@@ -45,12 +45,14 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
-from _common import load, mark, maxrss_gb  # noqa: E402
+from _common import load, mark, maxrss_gb, sequential_scheduler  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import hsvjax as hj  # noqa: E402
 from hsvjax._dynamics import state_scale  # noqa: E402
 from hsvjax._simulate import closed_loop_rhs, initial_state  # noqa: E402
+
+sequential_scheduler()  # before the first computation
 
 TARGET_MEM_GB, TARGET_RATIO, TARGET_100K_S = 4.0, 100.0, 1800.0
 

@@ -1,15 +1,13 @@
 """hsvjax: a differentiable JAX simulator of a flexible air-breathing hypersonic vehicle.
 
 Call ``hsvjax.enable_x64()`` (or set ``jax_enable_x64``) at program start: the library works in
-float64 and refuses to build a vehicle without it.
+float64 and refuses to build a vehicle without it. Importing hsvjax changes nothing in the process
+(no XLA flag, no JAX option): call ``hsvjax.prefer_sequential_scheduler()`` at program start, before
+the first computation, for XLA's CPU scheduler without its concurrency optimisation (the setting
+hsvjax's solver loops run best with), and see the other ``prefer_*`` calls.
 """
 
-# ruff: noqa: E402  (the XLA defaults go first, before any module that may start JAX)
 import importlib.metadata
-
-from . import _xla_flags
-
-_xla_flags.apply_defaults()  # before anything here starts JAX's backend (see its docstring)
 
 from . import atmosphere as atmosphere
 from . import presets as presets
@@ -39,6 +37,7 @@ from ._vehicle_io import vehicle_from_dict as vehicle_from_dict
 from ._vehicle_io import vehicle_to_dict as vehicle_to_dict
 from ._xla_flags import prefer_compile_speed as prefer_compile_speed
 from ._xla_flags import prefer_native_loops as prefer_native_loops
+from ._xla_flags import prefer_sequential_scheduler as prefer_sequential_scheduler
 from ._xla_flags import prefer_single_thread as prefer_single_thread
 
 try:

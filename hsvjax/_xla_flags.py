@@ -1,8 +1,10 @@
-"""XLA settings for hsvjax's programs: three opt-in ones, for compile-bound work
-(:func:`prefer_compile_speed`), for small programs run one at a time (:func:`prefer_single_thread`)
-and for solver loops compiled into one native function each (:func:`prefer_native_loops`), and a
-default one that hsvjax applies when it is imported (:func:`apply_defaults`: XLA's CPU scheduler
-without its concurrency optimisation)."""
+"""XLA settings for hsvjax's programs, each an explicit call made at program start (``import
+hsvjax`` changes nothing in the process): XLA's CPU scheduler without its concurrency optimisation
+(:func:`prefer_sequential_scheduler`, for any hsvjax program), compile-bound work
+(:func:`prefer_compile_speed`), small programs run one at a time (:func:`prefer_single_thread`) and
+solver loops compiled into one native function each (:func:`prefer_native_loops`).
+
+The measurements behind each choice are in ``benchmarks/README.md`` ("XLA settings")."""
 
 from __future__ import annotations
 
@@ -29,8 +31,6 @@ SMALL_LOOP_FLAG = f"--xla_backend_extra_options={SMALL_LOOP_OPTION}={SMALL_LOOP_
 THREADS_ENV = "PJRT_NPROC"
 _THREADS_VARS = ("PJRT_NPROC", "NPROC")
 _TESTED = ((0, 10),)  # jaxlib (major, minor) versions the flags were measured on
-# the flags apply_defaults() added in this process (empty: none, e.g. the backend had started)
-APPLIED: list[str] = []
 
 
 def _jaxlib_version() -> tuple[int, ...] | None:
@@ -59,13 +59,11 @@ def prefer_compile_speed(environ=None, version=None) -> bool:
 
     When it pays: short, compile-bound work — the test suite, a notebook, one loop transfer or a
     few gradient steps. The programs here are hundreds of small fusions inside solver loops, and
-    the newer emitters spend most of the compile time building an MLIR pipeline per fusion.
-    Measured on 2 cores, jaxlib 0.10.2, idle machine, back to back: a loop-transfer + disk-margin
-    program compiled in 6–8 s instead of 10–11 s; the reverse-mode gradient of Parker et al.'s
-    feedback-linearizing controller in 31 s instead of 40 s; a single simulation ran as fast.
-    When it does not: vmapped ensembles and sweeps. A 128-member ensemble of the climb ran
-    1.36–1.6× slower with it (the newer emitters vectorise the batch better), so the library does
-    not set it by default and the benchmarks do not use it.
+    the newer emitters spend most of the compile time building an MLIR pipeline per fusion; the
+    classic ones compile such programs markedly faster and run a single simulation as fast.
+    When it does not: vmapped ensembles and sweeps, which run slower with it (the newer emitters
+    vectorise the batch better), so the benchmarks do not use it (``benchmarks/compile_flags.py``
+    measures both).
 
     Call it at program start, before JAX's first computation (XLA reads ``XLA_FLAGS`` once); it
     warns and does nothing if the backend has already started. It does nothing when ``XLA_FLAGS``
@@ -86,21 +84,16 @@ def prefer_single_thread(environ=None, version=None) -> bool:
     Why. XLA's CPU runtime runs independent kernels of a program on its thread pool whenever
     some buffer of the program exceeds 512 bytes (a threshold compiled into XLA, with no flag).
     hsvjax's programs are solver loops of hundreds of tiny kernels per step: the hand-offs between
-    threads cost more than the parallel work saves. Measured on 2 cores, jaxlib 0.10.2, in
-    separate processes run back to back (results identical):
-
-    - the 3-vehicle tuning objective of ``tuning/optimize_gains.py``: 33–35 ms wall with XLA's
-      pool, 23–24 ms with one thread; its forward-mode gradient 113–188 ms wall (215–361 ms of
-      CPU) against 93–108 ms (``benchmarks/gradient_cost.py``);
-    - a 256-member ensemble of the climb (100 s, one vmapped call): 39.6 against 36.4
-      simulations/s, so XLA's second thread bought 9 % for twice the CPU time; 1024 members
-      over 400 s: 57.9 against 56.4 s wall, 103 against 56 s of CPU.
+    threads cost more than the parallel work saves, so the tuning objective and its gradient run
+    faster on one thread, and a large vmapped ensemble gains little from a second thread for
+    twice the CPU time (results are identical; ``benchmarks/gradient_cost.py`` and
+    ``benchmarks/ensemble_throughput.py --single-thread`` measure it).
 
     When it does not pay: :func:`hsvjax.sweep` runs chunks from several Python threads to use
-    the cores, and with a one-thread pool those chunks run one after the other (4096 γ-step
-    samples: 224 instead of 323 samples/s on 2 cores; after this call ``hj.sweep`` defaults to one
-    chunk thread). Other programs of yours in the process run single-threaded as well (a large
-    matrix product, say). So it is for gradient tuning, analyses and other work that runs one
+    the cores, and with a one-thread pool those chunks run one after the other
+    (``benchmarks/sweep_scale.py``; after this call ``hj.sweep`` defaults to one chunk thread).
+    Other programs of yours in the process run single-threaded as well (a large matrix product,
+    say). So it is for gradient tuning, analyses and other work that runs one
     small program at a time: the main job (``tuning/optimize_gains.py``),
     ``benchmarks/gradient_cost.py`` and the test suite call it; the library does not by default.
 
@@ -131,18 +124,14 @@ def prefer_native_loops(environ=None, version=None) -> bool:
     (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000``) to
     ``XLA_FLAGS``.
 
-    Why. XLA's CPU runtime dispatches every kernel of a loop body separately (about 50–70 ns
-    each on the project's machine), and one solver step is hundreds of small kernels. XLA can
-    instead compile a while loop whose body touches fewer bytes than a threshold, and calls no
-    custom call (LAPACK), into one native function. Its own threshold, 1024 bytes, takes none of
-    hsvjax's solver loops; 10^6 bytes takes those of one simulation and of a few vehicles, and
-    leaves large vmapped batches to the runtime, whose kernels vectorise them better. Measured on
-    2 cores, one XLA thread, jaxlib 0.10.2, back to back: the γ step on one vehicle 14.0 → 4.0 ms,
-    its reverse-mode gradient with checkpoints sized to the run 91 → 16 ms; the main job's
-    3-vehicle objective 33 → 11 ms (7.0 ms with :class:`hsvjax.tuning.Ensemble` running its
-    members one at a time), its 4-gain forward-mode gradient 89 → 45 ms (30 ms). With 10^8
-    bytes a 256-member ensemble of the climb ran at 46 instead of 51 simulations/s; with 10^6 it
-    is not affected.
+    Why. XLA's CPU runtime dispatches every kernel of a loop body separately, and one solver step
+    is hundreds of small kernels, so the dispatch, not the arithmetic, sets the cost of a small
+    simulation. XLA can instead compile a while loop whose body touches fewer bytes than a
+    threshold, and calls no custom call (LAPACK), into one native function. Its own threshold,
+    1024 bytes, takes none of hsvjax's solver loops; 10^6 bytes takes those of one simulation and
+    of a few vehicles (several times faster, and their gradients too), and leaves large vmapped
+    batches to the runtime, whose kernels vectorise them better (a much higher threshold slows
+    them down). ``benchmarks/gradient_cost.py`` measures it.
 
     Why it is not the default. The native loops round some operations differently in the last
     bits from XLA's ordinary kernels (a cost agreed to 2e-10), and a program can mix both: a loop
@@ -151,11 +140,12 @@ def prefer_native_loops(environ=None, version=None) -> bool:
     for bit: diffrax's ``RecursiveCheckpointAdjoint`` with fewer checkpoints than solver steps
     (its default) recomputes the forward pass from checkpoints in the backward pass, and when the
     recomputed steps round differently the adaptive solver can accept a different step. Then the
-    gradient is wrong: 0.09 % on a 3 s adaptive-backstepping case at ``rtol = 1e-10`` (its forward
-    pass took 1424 steps in the gradient program and 1425 in the evaluation). Forward mode
-    (``tu.Forward``, ``diffrax.ForwardMode``) and reverse mode with at least as many checkpoints
-    as steps (``tu.Reverse(checkpoints=N)``; ``tu.Auto`` sizes them so) recompute nothing and
-    gave the same gradients as without the flag (to 1e-10 or better). So call it for tuning through
+    gradient is wrong (its forward pass took one step more in the evaluation than in the gradient
+    program). Forward mode (``tu.Forward``, ``diffrax.ForwardMode``) and reverse mode with at
+    least as many checkpoints as steps (``tu.Reverse(checkpoints=N)``; ``tu.Auto`` sizes them so)
+    recompute nothing and give the same gradients as without the flag (to rounding). Under this
+    flag :class:`hsvjax.tuning.Auto` should be given
+    ``max_forward=hsvjax.tuning.NATIVE_MAX_FORWARD`` (see there why). So call it for tuning through
     :mod:`hsvjax.tuning` and for simulations and sweeps; do not combine it with your own
     ``jax.grad`` through ``hj.simulate`` on diffrax's default checkpoints.
 
@@ -218,29 +208,29 @@ def _add_flag_or_warn(flag, caller, environ=None, version=None) -> bool:
     return added
 
 
-def apply_defaults(environ=None, version=None) -> list[str]:
-    """What ``import hsvjax`` does to ``XLA_FLAGS``: it adds :data:`SCHEDULER_FLAG`
-    (``--xla_cpu_enable_concurrency_optimized_scheduler=false``) when that is still possible.
+def prefer_sequential_scheduler(environ=None, version=None) -> bool:
+    """Order each XLA program for one thread: add :data:`SCHEDULER_FLAG`
+    (``--xla_cpu_enable_concurrency_optimized_scheduler=false``) to ``XLA_FLAGS``.
 
-    Why: with XLA's default scheduler a simulation of the γ step (661 solver steps, one vehicle)
-    took 70 ms wall and 137 ms of CPU on 2 idle cores; without its concurrency optimisation 37 ms
-    and 37 ms, and the 3-vehicle tuning objective of ``tuning/optimize_gains.py`` 46 ms instead
-    of 90 ms (jaxlib 0.10.2, results identical). Large vmapped batches are about even: 256
-    vehicles on 100 s of the climb ran in 7.5 s instead of 8.2 s, 256 on the γ step in 1.44 s
-    instead of 1.15 s (there XLA's concurrency kept 1.7 cores busy).
+    Why. XLA's CPU scheduler, by default, orders a program for concurrency, and its runtime then
+    runs independent kernels on the thread pool. hsvjax's solver loops are hundreds of tiny kernels
+    per step, and the hand-offs between threads cost far more than they save: a single simulation
+    or a tuning objective runs markedly faster, and with far less CPU time, without it. Large
+    vmapped batches are about even. Results are identical. ``benchmarks/ensemble_throughput.py``
+    and ``benchmarks/linearize_batch.py`` measure it (``HSVJAX_XLA_DEFAULTS=0`` makes the benchmark
+    scripts skip this call).
+    :func:`prefer_native_loops` is faster still for small programs, with a caveat (see there).
 
-    It is skipped, silently, when JAX's backend has already started (import hsvjax before your
-    first JAX computation to get it), when ``XLA_FLAGS`` already sets the option (set
-    ``--xla_cpu_enable_concurrency_optimized_scheduler=true`` to keep XLA's default), when the
-    environment variable ``HSVJAX_XLA_DEFAULTS`` is ``0``, and on jaxlib versions other than 0.10
-    (XLA aborts on a flag it does not know). Returns the flags added (also kept in
-    :data:`APPLIED`); subprocesses started later (notebook kernels, Dask workers) inherit them.
-    :func:`prefer_native_loops` is faster still but not a default (see there why).
+    This is the setting to call in any program that runs hsvjax's simulations; the scripts, the
+    notebooks and the test suite call it. Earlier versions applied it at ``import hsvjax``; the
+    library no longer changes the process at import.
+
+    Call it at program start, before JAX's first computation (XLA reads ``XLA_FLAGS`` once); it
+    warns and does nothing if the backend has already started. It does nothing when ``XLA_FLAGS``
+    already sets the option (set ``--xla_cpu_enable_concurrency_optimized_scheduler=true`` to keep
+    XLA's default) and on jaxlib versions other than the one it was measured on (0.10), since XLA
+    aborts on a flag it does not know. Subprocesses started later (notebook kernels, Dask workers)
+    inherit it. Returns whether the flag was added; ``environ`` and ``version`` are for tests, as
+    for :func:`prefer_compile_speed`.
     """
-    environ = os.environ if environ is None else environ
-    if environ.get("HSVJAX_XLA_DEFAULTS", "1") == "0":
-        return []
-    added = [SCHEDULER_FLAG] if _add_flag(SCHEDULER_FLAG, environ, version) else []
-    if environ is os.environ:
-        APPLIED.extend(added)
-    return added
+    return _add_flag_or_warn(SCHEDULER_FLAG, "prefer_sequential_scheduler", environ, version)

@@ -14,10 +14,14 @@ import pytest  # noqa: E402
 
 import hsvjax as hj  # noqa: E402
 
-# The suite is compile-bound: XLA's classic CPU kernel emitters compile these programs about a
-# third faster (hj.prefer_compile_speed explains the trade-off: vmapped ensembles run slower with
-# them, so the library's default and the benchmarks keep XLA's). Before the first computation;
-# the notebook kernels started by tests/test_notebooks.py inherit it through XLA_FLAGS.
+# Before the first computation (XLA reads its flags once), the settings hsvjax's programs run
+# with; the notebook kernels and child processes started by the tests inherit them through
+# XLA_FLAGS. XLA's CPU scheduler without its concurrency optimisation
+# (hj.prefer_sequential_scheduler), as the scripts and notebooks use it.
+hj.prefer_sequential_scheduler()
+# The suite is compile-bound: XLA's classic CPU kernel emitters compile these programs faster
+# (hj.prefer_compile_speed explains the trade-off: vmapped ensembles run slower with them, so the
+# benchmarks keep XLA's).
 hj.prefer_compile_speed()
 # Each test runs small programs one at a time, and pytest-xdist already puts one worker on each
 # core: XLA's own thread pool would only add hand-offs between threads (hj.prefer_single_thread).

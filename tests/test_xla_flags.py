@@ -1,8 +1,11 @@
-"""hj.prefer_compile_speed (hsvjax/_xla_flags.py): the XLA flag is added only on the jaxlib it was
-measured on, never over the user's own choice, and too late it warns instead of pretending."""
+"""The XLA settings (hsvjax/_xla_flags.py): ``import hsvjax`` changes nothing in the process; each
+``prefer_*`` flag is added only on the jaxlib it was measured on, never over the user's own choice,
+and too late it warns instead of pretending."""
 
 import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -45,35 +48,62 @@ def test_the_suite_runs_with_it():
         assert xf.FLAG in os.environ.get("XLA_FLAGS", "")
 
 
-def test_import_defaults_add_the_scheduler_flag_where_measured():
+_IMPORT_CHILD = """
+import json, os, sys
+before = dict(os.environ)
+import hsvjax
+import hsvjax.tuning, hsvjax.controllers, hsvjax.plotting
+after = dict(os.environ)
+changed = sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k))
+print(json.dumps(changed))
+"""
+
+
+@pytest.mark.slow
+def test_import_leaves_the_environment_unchanged():
+    # in a fresh process: importing hsvjax (and its subpackages) sets, changes and removes no
+    # environment variable (XLA_FLAGS above all); the settings are explicit prefer_* calls
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PJRT_NPROC", "NPROC")}
+    run = subprocess.run(
+        [sys.executable, "-c", _IMPORT_CHILD], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.split("\n")[-2] == "[]"
+
+
+def test_sequential_scheduler_where_measured_and_never_over_the_users_choice():
     env = {}
-    assert xf.apply_defaults(env, (0, 10)) == [xf.SCHEDULER_FLAG]
+    assert hj.prefer_sequential_scheduler(env, (0, 10))
     assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
-    assert xf.apply_defaults(env, (0, 10)) == []  # once only
+    assert not hj.prefer_sequential_scheduler(env, (0, 10))  # once only
     assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG
     for version in ((0, 4), (0, 11), (1, 0)):
         env = {}
-        assert xf.apply_defaults(env, version) == [] and "XLA_FLAGS" not in env
+        assert not hj.prefer_sequential_scheduler(env, version) and "XLA_FLAGS" not in env
     env = {"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=true"}
-    assert xf.apply_defaults(env, (0, 10)) == []
+    assert not hj.prefer_sequential_scheduler(env, (0, 10))
     assert env["XLA_FLAGS"] == "--xla_cpu_enable_concurrency_optimized_scheduler=true"
-    env = {"HSVJAX_XLA_DEFAULTS": "0"}
-    assert xf.apply_defaults(env, (0, 10)) == [] and "XLA_FLAGS" not in env
     # both settings together: each keeps to its own option
     env = {}
-    xf.apply_defaults(env, (0, 10))
+    hj.prefer_sequential_scheduler(env, (0, 10))
     assert hj.prefer_compile_speed(env, (0, 10))
     assert env["XLA_FLAGS"] == xf.SCHEDULER_FLAG + " " + xf.FLAG
 
 
-def test_the_suite_runs_with_the_import_defaults():
-    # conftest imports hsvjax before the first computation; CI's environment sets no XLA_FLAGS
-    flags = os.environ.get("XLA_FLAGS", "")
-    if xf._jaxlib_version() in xf._TESTED and os.environ.get("HSVJAX_XLA_DEFAULTS") != "0":
+def test_sequential_scheduler_too_late_warns(monkeypatch):
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.warns(UserWarning, match="already started"):
+        assert not hj.prefer_sequential_scheduler(version=(0, 10))
+    assert os.environ["XLA_FLAGS"] == ""
+
+
+def test_the_suite_runs_with_the_sequential_scheduler():
+    # tests/conftest.py calls hj.prefer_sequential_scheduler() before the first computation
+    if xf._jaxlib_version() in xf._TESTED:
         # added here, or by the process this one inherited its environment from (xdist's
         # controller): either way the option is set
-        assert "xla_cpu_enable_concurrency_optimized_scheduler" in flags
-        assert set(xf.APPLIED) <= {xf.SCHEDULER_FLAG}
+        assert "xla_cpu_enable_concurrency_optimized_scheduler" in os.environ.get("XLA_FLAGS", "")
 
 
 def test_native_loops_flag_where_measured_and_never_over_the_users_map():
@@ -129,15 +159,13 @@ print(repr(float(value)), *[repr(float(grad[k])) for k in ("K1", "K2", "K3", "K4
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(xf._jaxlib_version() not in xf._TESTED, reason="measured on jaxlib 0.10")
 def test_native_loops_reach_xla_and_simulate_the_same():
     # in child processes (XLA reads its flags once): with the flag a loop touching about 10 kB
     # compiles to one native function and one touching about 16 MB does not; without it
     # neither does; a short simulation ends at the same gamma to rounding, in as many steps; and
     # a forward-mode tuning gradient (what the main job runs under native loops) is the same
-    import subprocess
-    import sys
-
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     out = {}
     for native in ("1", "0"):
@@ -220,14 +248,16 @@ def test_reverse_on_default_checkpoints_warns_under_native_loops(monkeypatch):
         tu.Reverse().prepare(problem)
 
 
-def test_auto_keeps_forward_mode_to_few_parameters_under_native_loops(monkeypatch):
+def test_auto_takes_its_forward_limit_from_its_argument_only(monkeypatch):
     from hsvjax import tuning as tu
 
-    monkeypatch.setenv("XLA_FLAGS", "")
-    assert tu.Auto().forward_limit() == tu.gradients.RUNTIME_MAX_FORWARD == 16
-    assert isinstance(tu.Auto().resolve(10), tu.Forward)
-    monkeypatch.setenv("XLA_FLAGS", xf.SMALL_LOOP_FLAG)
-    assert tu.Auto().forward_limit() == tu.gradients.NATIVE_MAX_FORWARD == 4
-    assert isinstance(tu.Auto().resolve(4), tu.Forward)
-    assert isinstance(tu.Auto().resolve(10), tu.Reverse)
-    assert isinstance(tu.Auto(max_forward=16).resolve(10), tu.Forward)  # the user's limit stands
+    assert tu.RUNTIME_MAX_FORWARD == 16 and tu.NATIVE_MAX_FORWARD == 4
+    for flags in ("", xf.SMALL_LOOP_FLAG):  # the process's XLA flags change nothing
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        assert tu.Auto().forward_limit() == tu.RUNTIME_MAX_FORWARD
+        assert isinstance(tu.Auto().resolve(10), tu.Forward)
+        native = tu.Auto(max_forward=tu.NATIVE_MAX_FORWARD)  # as the main job under native loops
+        assert isinstance(native.resolve(4), tu.Forward)
+        assert isinstance(native.resolve(10), tu.Reverse)
+    with pytest.raises(ValueError, match="max_forward"):
+        tu.Auto(max_forward=-1)

@@ -261,6 +261,7 @@ def main(argv=None):
     )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    hj.prefer_sequential_scheduler()  # before the first computation
     hj.enable_x64()
     hj.enable_compilation_cache(
         os.environ.get(

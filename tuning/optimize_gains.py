@@ -497,6 +497,7 @@ def main(argv=None):
 
 
 def run(args, out):
+    hj.prefer_sequential_scheduler()  # before the first computation (XLA reads its flags once)
     if not args.xla_default_emitters and args.ensemble <= 32:
         hj.prefer_compile_speed()  # before the first computation (XLA reads its flags once)
     if not args.xla_threads:
@@ -528,9 +529,11 @@ def run(args, out):
 
     t0 = time.perf_counter()
     optimizer = tu.default_optimizer(args.lr) if args.method == "adam" else optax.lbfgs()
-    gradient = dict(auto=tu.Auto(), forward=tu.Forward(), reverse=tu.Auto(max_forward=0))[
-        args.gradient
-    ]
+    # Auto's forward-mode limit follows the native-loops setting chosen above (see tu.Auto)
+    max_forward = tu.RUNTIME_MAX_FORWARD if args.no_native_loops else tu.NATIVE_MAX_FORWARD
+    gradient = dict(
+        auto=tu.Auto(max_forward=max_forward), forward=tu.Forward(), reverse=tu.Auto(max_forward=0)
+    )[args.gradient]
     res = tu.optimize(
         problem,
         optimizer,

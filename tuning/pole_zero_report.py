@@ -33,6 +33,7 @@ def main(argv=None):
     p.add_argument("--V", type=float, default=7702.0808, help="airspeed, ft/s")
     p.add_argument("--out", default="out", help="output folder")
     args = p.parse_args(argv)
+    hj.prefer_sequential_scheduler()  # before the first computation
 
     t0 = time.perf_counter()
     veh = hj.presets.get(args.preset)

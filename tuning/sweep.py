@@ -150,6 +150,7 @@ def main(argv=None):
         "--ad", action="store_true", help="AD sensitivities at the nominal vehicle (slow compile)"
     )
     args = p.parse_args(argv)
+    hj.prefer_sequential_scheduler()  # before the first computation
 
     root = pathlib.Path(args.out)
     root.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,8 @@ from .goals import OvershootGoal as OvershootGoal
 from .goals import PhaseMarginGoal as PhaseMarginGoal
 from .goals import SettlingTimeGoal as SettlingTimeGoal
 from .goals import TrackingGoal as TrackingGoal
+from .gradients import NATIVE_MAX_FORWARD as NATIVE_MAX_FORWARD
+from .gradients import RUNTIME_MAX_FORWARD as RUNTIME_MAX_FORWARD
 from .gradients import AbstractGradientMode as AbstractGradientMode
 from .gradients import Auto as Auto
 from .gradients import Forward as Forward

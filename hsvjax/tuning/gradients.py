@@ -26,6 +26,8 @@ __all__ = [
     "Forward",
     "Reverse",
     "Auto",
+    "RUNTIME_MAX_FORWARD",
+    "NATIVE_MAX_FORWARD",
     "value_and_grad",
     "checkpoints_for",
     "gradient_cost_ratio",
@@ -128,37 +130,35 @@ class Reverse(AbstractGradientMode):
         return jax.value_and_grad(fn)(params)
 
 
-# Auto's forward-mode limits (free parameters), on XLA's runtime and under native loops.
+# Auto's forward-mode limits (free parameters): its default, for XLA's runtime, and the one to
+# pass under hj.prefer_native_loops() (see Auto).
 RUNTIME_MAX_FORWARD = 16
 NATIVE_MAX_FORWARD = 4
 
 
 class Auto(AbstractGradientMode):
     """:class:`Forward` for at most ``max_forward`` free parameters (scalar entries), else
-    :class:`Reverse`; always reverse under a line-search optimiser. ``max_forward=None``
-    (default): 16, or 4 under :func:`hsvjax.prefer_native_loops`.
+    :class:`Reverse`; always reverse under a line-search optimiser. ``max_forward``: default
+    :data:`RUNTIME_MAX_FORWARD` (16), for XLA's ordinary runtime; pass
+    :data:`NATIVE_MAX_FORWARD` (4) in a program that calls :func:`hsvjax.prefer_native_loops`, as
+    ``tuning/optimize_gains.py`` does. The limit is this argument only: ``Auto`` reads no process
+    state.
 
-    Why 16 on XLA's runtime: below where the two modes cost the same on the γ-step tuning problem
-    of ``tuning/optimize_gains.py`` (``benchmarks/gradient_cost.py``, one vehicle: forward about
-    2.6 + 0.09 p evaluations, 5.49 at 32 parameters against 4.38 for reverse with sized
-    checkpoints; 6.45 against 5.97 after the vector field got cheaper). On Parker et al.'s climb
-    (10 LQR weights) forward mode costs 5.85 evaluations against reverse's 14.2, compiles in 30 s
-    against 72 s and stores no trajectory. The runtime's per-kernel dispatch, not the arithmetic,
-    set those costs, and the tangents rode along almost free.
+    Why 16 on XLA's runtime: the runtime's per-kernel dispatch, not the arithmetic, sets the cost
+    of a simulation, and the forward-mode tangents ride along almost free, so forward mode is the
+    cheaper one (and stores no trajectory) up to about that many parameters on the γ-step and
+    climb tuning problems (``benchmarks/gradient_cost.py``; its README gives the costs).
 
-    Why 4 under native loops: there the arithmetic is the cost, and every tangent adds most of an
-    evaluation (3 vehicles, 2 cores, 2026-12-19): on the γ step forward mode costs 3.4
-    evaluations at 4 parameters and 29 at 32, reverse with sized checkpoints 4.3 and 4.1; on the
-    climb's 10 LQR weights forward costs 15.4 and reverse 4.4 (0.36 s, against 1.92 s on the
-    runtime).
+    Why 4 under native loops: there the dispatch is gone and the arithmetic is the cost, so every
+    tangent adds most of an evaluation, and reverse mode with sized checkpoints is cheaper beyond
+    a few parameters (same benchmark).
 
     ``checkpoints`` of the reverse mode: ``"auto"`` (default) sizes them to the problem's runs by
     :func:`checkpoints_for` when the gradient is first taken (one extra forward simulation,
-    compiled once; halves the reverse-mode cost against diffrax's default on the 32-parameter
-    benchmark, and recomputes nothing, which native loops need), an int fixes them, ``None``
-    leaves diffrax's default."""
+    compiled once; much cheaper than diffrax's default, and recomputes nothing, which native
+    loops need), an int fixes them, ``None`` leaves diffrax's default."""
 
-    max_forward: int | None = None
+    max_forward: int = RUNTIME_MAX_FORWARD
     checkpoints: int | str | None = "auto"
 
     def __check_init__(self):
@@ -166,12 +166,16 @@ class Auto(AbstractGradientMode):
             raise ValueError(
                 f"Auto(checkpoints={self.checkpoints!r}): give 'auto', a positive int or None."
             )
+        if not isinstance(self.max_forward, int) or self.max_forward < 0:
+            raise ValueError(
+                f"Auto(max_forward={self.max_forward!r}): give a number of free parameters >= 0 "
+                "(tu.RUNTIME_MAX_FORWARD by default, tu.NATIVE_MAX_FORWARD under "
+                "hj.prefer_native_loops())."
+            )
 
     def forward_limit(self) -> int:
-        """The most free parameters differentiated in forward mode (``max_forward`` resolved)."""
-        if self.max_forward is not None:
-            return self.max_forward
-        return NATIVE_MAX_FORWARD if _xla_flags.native_loops_active() else RUNTIME_MAX_FORWARD
+        """The most free parameters differentiated in forward mode (``max_forward``)."""
+        return self.max_forward
 
     def resolve(self, n_params, line_search=False):
         if line_search or n_params > self.forward_limit():
