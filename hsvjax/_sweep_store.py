@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import fcntl
 import functools
 import hashlib
 import io
@@ -36,6 +35,11 @@ import numpy as np
 
 from . import atmosphere
 from ._simulate import SimResult
+
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): msvcrt's byte-range lock below
+    fcntl = None  # type: ignore[assignment]
 
 FORMAT = "hsvjax-sweep/2"
 RESULT_NAMES = tuple(SimResult._name_to_item)
@@ -323,7 +327,13 @@ def _open_regular(path: pathlib.Path, flags=os.O_RDONLY, mode=0o644) -> int:
             raise _NotRegular(f"{path} is {_kind(before)}")
     try:
         fd = os.open(
-            path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), mode
+            path,
+            flags
+            | getattr(os, "O_NOFOLLOW", 0)
+            | getattr(os, "O_NONBLOCK", 0)
+            | getattr(os, "O_CLOEXEC", 0)
+            | getattr(os, "O_BINARY", 0),
+            mode,
         )
     except OSError as err:
         if err.errno == errno.ELOOP:
@@ -357,7 +367,8 @@ def _write_atomic(path: pathlib.Path, writer):
         with os.fdopen(fd, "wb") as f:
             writer(f)
             f.flush()
-            os.fchmod(f.fileno(), 0o644)
+            if hasattr(os, "fchmod"):  # mkstemp makes it 0600
+                os.fchmod(f.fileno(), 0o644)
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -530,9 +541,7 @@ class _FolderLock:
                     f"sweep: {err}, not a lock file; remove it (a sweep folder holds regular "
                     "files only)."
                 ) from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            if not _try_lock(fd):
                 owner = _owner(fd)
                 os.close(fd)
                 self._refuse(owner)
@@ -556,7 +565,8 @@ class _FolderLock:
                     stacklevel=2,
                 )
             os.ftruncate(fd, 0)
-            os.pwrite(fd, json.dumps(me).encode(), 0)
+            os.lseek(fd, 0, os.SEEK_SET)
+            os.write(fd, json.dumps(me).encode())
             self.fd = fd
             return self
         raise RuntimeError(f"sweep: could not take the lock {self.file}.")
@@ -569,10 +579,25 @@ class _FolderLock:
         self.fd = None
 
 
+def _try_lock(fd) -> bool:
+    """Take an exclusive lock on the open file ``fd`` without waiting; False when it is held."""
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        else:  # pragma: no cover - Windows
+            import msvcrt
+
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+    except OSError:
+        return False
+    return True
+
+
 def _owner(fd) -> dict:
     """The JSON a lock file holds (``{}`` when empty or unreadable)."""
     try:
-        data = os.pread(fd, _MAX_LOCK_BYTES, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        data = os.read(fd, _MAX_LOCK_BYTES)
         owner = json.loads(data) if data.strip() else {}
     except (OSError, ValueError, RecursionError):
         owner = {"pid": "?", "host": "?", "since": "? (unreadable lock file)"}

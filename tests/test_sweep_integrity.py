@@ -210,6 +210,22 @@ def test_a_chunk_without_identity_is_not_used(swept, setup, tmp_path):
         _same(_sweep(setup, path), swept)
 
 
+def test_a_chunk_with_wrong_shapes_or_samples_is_damaged(swept, setup, tmp_path):
+    """A chunk that carries this sweep's fingerprint but not its shapes, or the samples of another
+    chunk, is left out (load_sweep) or set aside and recomputed (sweep)."""
+    path = _copy(swept, tmp_path)
+    with np.load(path / "chunk_00000.npz") as z:
+        d = {k: z[k] for k in z.files}
+    np.savez(path / "chunk_00000.npz", **(d | {"traj_gamma": d["traj_gamma"][:, :2]}))
+    np.savez(path / "chunk_00001.npz", **d)  # samples 0..3 in the place of 4..7
+    with pytest.warns(UserWarning, match="2 damaged chunk"):
+        assert hj.load_sweep(path).n_done == 0
+    with pytest.warns(UserWarning) as record:
+        _same(_sweep(setup, path), swept)
+    text = " ".join(str(w.message) for w in record)
+    assert "wrong shape of traj_gamma" in text and "sample numbers of another chunk" in text
+
+
 def test_resuming_across_a_controller_change_is_refused(swept, setup, tmp_path):
     path = _copy(swept, tmp_path)
     (path / "chunk_00001.npz").unlink()  # an unfinished sweep
