@@ -40,8 +40,8 @@ hsvjax. Units of the saved variables: angles in degrees, V in ft/s, h in ft, Q i
 dimensionless (also listed in the manifest's ``units``).
 
 Where chunks run: in this process by default, one chunk per CPU core at a time (``threads``; each
-chunk is one vmapped, compiled call, run from its own Python thread: on 2 cores this is 1.86×
-the rate of one chunk at a time, benchmarks/sweep_scale.py); on a ``dask.distributed`` cluster
+chunk is one vmapped, compiled call, run from its own Python thread, so the cores work together;
+``benchmarks/sweep_scale.py`` measures the rate); on a ``dask.distributed`` cluster
 when ``client=`` is given — every remaining chunk becomes one task that recomputes its samples from
 ``(key, chunk)`` and returns arrays, and this process writes the files as tasks finish. Worker
 processes switch JAX to float64 inside the task. The threads already keep the cores of one machine
@@ -256,8 +256,7 @@ def sweep(
 
 def _default_threads() -> int:
     """One chunk thread per core, or 1 when XLA's pool has one thread: the chunks would only
-    queue for it (4096 γ-step samples on 2 cores: 224 samples/s with two threads of chunks on a
-    one-thread pool, 323 with XLA's default pool)."""
+    queue for it (``benchmarks/sweep_scale.py`` compares the two)."""
     return 1 if _xla_pool_size() == 1 else _cores()
 
 

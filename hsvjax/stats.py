@@ -275,8 +275,8 @@ def ad_sensitivities(
     true derivative of that plant); pass ``"smooth"`` for the smoothed plant. Raises
     ``RuntimeError`` when the run at that point is not successful. ``mode="reverse"``
     (``jax.jacrev`` with diffrax's checkpointed adjoint) or ``"forward"`` (``jax.jacfwd`` with
-    ``diffrax.ForwardMode``; one tangent per input). Compiling the reverse pass of the γ step closed
-    loop takes one to three minutes on a CPU.
+    ``diffrax.ForwardMode``; one tangent per input). Compiling the reverse pass through a
+    closed-loop simulation is the slow part of a first call; later calls reuse it.
     """
     import jax.numpy as jnp
     import numpy as np

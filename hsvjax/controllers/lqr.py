@@ -37,8 +37,8 @@ They give a slowest closed-loop pair at about -0.13 +- 0.13j rad/s (three_mode a
 trim) and -0.17 +- 0.16j (parker2007 at 85,000 ft, qbar 2000 psf). The gamma integral weight
 sets the speed: in ``fpa_step`` (1 deg step at Mach 10, elevator limited to 20 deg with a
 14.6 deg trim) the default peaks at 18.8 deg of elevator, while a 0.5 deg s magnitude saturates
-it and the vehicle departs -- a fixed-point LQI at Mach 10 is slow (gamma about 0.4 deg after
-7 s, 0.99 deg after 22 s) because the climb needs a large normal acceleration.
+it and the vehicle departs -- a fixed-point LQI at Mach 10 is slow (the 1 deg step takes tens of
+seconds to settle) because the climb needs a large normal acceleration.
 """
 
 from __future__ import annotations

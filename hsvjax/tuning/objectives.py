@@ -293,11 +293,11 @@ class Ensemble(eqx.Module):
     another (``jax.lax.map``). Default: one member at a time for ensembles of up to
     :data:`SEQUENTIAL_UP_TO` members, else all together. Under :func:`hsvjax.prefer_native_loops`
     one member's solver loop compiles to a single native function, which a vmapped loop cannot
-    when its members save their outputs at different steps (a scatter). Measured on the γ step (2
-    cores, one XLA thread, native loops): 3 members took 7.0 ms one at a time against 10.9 ms
-    vmapped (the 4-gain forward-mode gradient 30 against 44 ms), 16 members 35.8 against 35.5 ms;
-    without native loops 3 members took 40 against 43 ms and compiled faster (6.5 against 7.9 s).
-    The costs are the same either way."""
+    when its members save their outputs at different steps (a scatter), so a few members run
+    faster one at a time (and their gradient too), while from about :data:`SEQUENTIAL_UP_TO`
+    members the two are even; without native loops a few members one at a time are about as fast
+    as vmapped and compile faster (``benchmarks/README.md``, "Measurements behind the library's
+    defaults"). The costs are the same either way."""
 
     cost: eqx.Module
     vehicles: Vehicle | None
