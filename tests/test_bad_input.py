@@ -388,6 +388,7 @@ def test_folder_of_an_older_version_with_fewer_result_codes_resumes(swept, sweep
     )
 
 
+@pytest.mark.slow
 def test_a_second_writer_is_refused_while_the_first_runs(swept, sweep_setup, tmp_path):
     path = _copy(swept, tmp_path)
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])

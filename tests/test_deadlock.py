@@ -88,6 +88,7 @@ def _run_watched(cmd, env):
         return proc.returncode, log.read()
 
 
+@pytest.mark.slow
 def test_batch_pipeline_does_not_hang(tmp_path):
     script = tmp_path / "pipeline.py"
     script.write_text(SCRIPT)

@@ -134,8 +134,8 @@ def test_c1_loop_closes_to_the_closed_loop_linearization(c1_setup):
     L = hj.loop_transfer(veh, ctrl, scen)
     assert L.input_names == ("Phi_c", "delta_e_c")
     np.testing.assert_allclose(L.mismatch, 0.0, atol=1e-9)
-    cll = getattr(hj, "closed_loop_linearization", None) or hj.studies.closed_loop_linearization
-    ref = np.linalg.eigvals(np.asarray(cll(veh, ctrl, hj.trim(veh, scen.condition)).A))
+    cl = hj.closed_loop_linearization(veh, ctrl, hj.trim(veh, scen.condition))
+    ref = np.linalg.eigvals(np.asarray(cl.A))
     got = np.linalg.eigvals(np.asarray(hj.feedback(L).A))
     # every pole of the closed-loop linearization is a pole of the closed loop; the extra ones
     # are the reference-model poles at -omega_ref (= -1), held here at the setpoint

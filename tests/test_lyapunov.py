@@ -103,9 +103,14 @@ def test_random_gain_search_deterministic(veh3, grid):
     for name, (lo, hi) in an.HIERARCHICAL_RANGES.items():
         v = np.asarray(getattr(a.samples, name))
         assert v.min() >= lo and v.max() <= hi
-    if int(a.n_accepted) > 0:
-        ok = np.asarray(a.violations) == 0
-        assert float(a.mean) == pytest.approx(float(np.min(np.asarray(a.means)[ok])))
+    # without the elevator check most of these 64 samples pass (52 with this key), so the search
+    # must accept some, and its answer is the accepted sample of most negative mean V'
+    ok = (np.asarray(a.violations) == 0) & np.isfinite(np.asarray(a.means))
+    assert int(a.n_accepted) == int(ok.sum()) > 0
+    best = int(np.argmin(np.where(ok, np.asarray(a.means), np.inf)))
+    assert float(a.mean) == pytest.approx(float(np.asarray(a.means)[best])) and float(a.mean) < 0
+    for name in ("K1", "K2", "K3", "K4"):
+        assert float(getattr(a.gains, name)) == float(np.asarray(getattr(a.samples, name))[best])
 
 
 def test_max_K2_original_puts_alpha_r_at_10_deg(veh3):

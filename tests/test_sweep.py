@@ -160,6 +160,7 @@ def test_changed_settings_are_refused(setup, full):
     _assert_same(again, full)
 
 
+@pytest.mark.slow
 def test_dask_cluster_equals_in_process(setup, full, tmp_path):
     distributed = pytest.importorskip("distributed")
     veh, ctrl, sc, model, key = setup

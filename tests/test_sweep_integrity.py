@@ -449,6 +449,7 @@ LOCK_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_stale_lock_is_taken_over_by_one_process_only(tmp_path):
     """Two processes find the lock of a process that no longer runs and try to take it over at
     the same moment (both wait for a signal file after importing): one takes it, one is refused."""
