@@ -1,12 +1,14 @@
-"""Closed-loop ensemble throughput: S1 (seed 000's climb) under C1 for an uncertainty ensemble, one
-compiled ``hj.simulate_ensemble`` call against the same closed loop in numpy + scipy.
+"""Closed-loop ensemble throughput: Parker et al. 2007's climb under their feedback-linearizing
+controller for an uncertainty ensemble, one compiled ``hj.simulate_ensemble`` call against the same
+closed loop in numpy + scipy.
 
 The ensemble is the parker2007 vehicle with six independent U(0.95, 1.05) factors drawn from an
 explicit PRNG key (``--seed``): one on ``m``, one on ``Iyy``, and one per coefficient group — every
 lift coefficient ``CL_*``, every drag coefficient ``CD_*``, every moment coefficient ``CM_*`` and the
-eight thrust coefficients ``beta`` (each group scaled by its one factor). The controller is C1
-(``FeedbackLinearization.from_seed`` on the *nominal* vehicle, seed 000's weights); the scenario is
-``parker_climb`` (400 s, hard saturation, actuators on).
+eight thrust coefficients ``beta`` (each group scaled by its one factor). The controller is Parker
+et al.'s approximate feedback linearization (``FeedbackLinearization.parker2007`` on the *nominal*
+vehicle, with its default LQR weights); the scenario is ``parker_climb`` (400 s, hard saturation,
+actuators on).
 
 * JAX: ``jax.jit`` of ``hj.simulate_ensemble`` over all ``--n`` members, ``--batch-size`` at a time.
   Tracing + lowering + compilation (ahead of time, ``.lower().compile()``) is timed separately from
@@ -14,11 +16,12 @@ eight thrust coefficients ``beta`` (each group scaled by its one factor). The co
   compilation cache is used, so the compile time is a cold one.
 * numpy/scipy: the same closed loop written in numpy — the plant is the independent transcription
   ``tests/reference_model.py`` (with the commands clipped to the vehicle's limits, as the library's
-  hard saturation does), the C1 inner loop uses Lie derivatives of the COM (MODEL.md §6) derived
+  hard saturation does), the controller's inner loop uses Lie derivatives of the control-oriented
+  model (docs/model.md) derived
   *symbolically* here with sympy and lambdified (``L_f V .. L_f^3 V``, ``L_f gamma .. L_f^3 gamma``
   and the decoupling matrix), the reference model and the climb profile are re-written in numpy.
   It is integrated member by member with ``scipy.integrate.solve_ivp`` (RK45 = Dormand-Prince 5(4),
-  the seed's integrator) for the first ``--n-scipy`` members. hj.simulate integrates the state
+  Parker et al.'s integrator) for the first ``--n-scipy`` members. hj.simulate integrates the state
   divided by per-state scales with rtol = atol = 1e-7 on the scaled state, which is the same as
   rtol = 1e-7 and a per-component atol = 1e-7 * scale on the unscaled state (both solvers use the
   RMS norm of err / (atol + rtol |y|)); the scales are taken from the library so the two agree.
@@ -35,7 +38,7 @@ Gradient: one reverse-mode gradient (``jax.value_and_grad``, diffrax's default
 
     J = mean over members of  integral_0^T [ ((V - V_m) / V_m)^2 + ((gamma - gamma_m) / 1 deg)^2 ] dt
 
-(V_m, gamma_m: C1's reference-model outputs, i.e. the filtered commands the loop tracks; trapezoid
+(V_m, gamma_m: the controller's reference-model outputs, i.e. the filtered commands the loop tracks; trapezoid
 rule on the saved 1 s grid) with respect to the gains ``(ctrl.K_V, ctrl.K_gamma)``, with
 ``saturation="smooth"``, on the first ``--n-grad`` members; its run time is divided by the run time
 of the forward evaluation of the same J (same members, same saturation). Both compile times are
@@ -46,7 +49,7 @@ Peak memory is ``resource.getrusage(RUSAGE_SELF).ru_maxrss``: the process-wide h
 
 Run from the repository root::
 
-    python benchmarks/ensemble_throughput.py --quick          # n = 16, 40 s of S1: a smoke run
+    python benchmarks/ensemble_throughput.py --quick          # n = 16, 40 s of the climb: a smoke run
     python benchmarks/ensemble_throughput.py                  # n = 1024, scipy on 8, gradient on 64
     python benchmarks/ensemble_throughput.py --n 256 --n-scipy 4 --n-grad 16 --batch-size 128
 """
@@ -158,7 +161,7 @@ def speed_of_sound(h_ft: float) -> float:
 
 
 class NumpyClimb:
-    """S1's climb commands (SCENARIOS.md S1, the numbers of the scenario's ClimbProfile)."""
+    """The climb's commands (the numbers of the ``parker_climb`` scenario's ClimbProfile)."""
 
     def __init__(self, prof):
         get = lambda k: float(np.asarray(getattr(prof, k)))
@@ -194,7 +197,7 @@ class NumpyClimb:
 
 
 def numpy_closed_loop(nv: rm.NumpyVehicle, lie_fn, K_V, K_g, omega_ref, climb, limits):
-    """``rhs(t, y)`` of plant (12 states, tests/reference_model.py order) + C1 (8 states: reference
+    """``rhs(t, y)`` of plant (12 states, tests/reference_model.py order) + controller (8 states: reference
     models of V and gamma, 3 each, then the two error integrals)."""
     K_V = [float(k) for k in K_V]
     K_g = [float(k) for k in K_g]
@@ -220,7 +223,7 @@ def numpy_closed_loop(nv: rm.NumpyVehicle, lie_fn, K_V, K_g, omega_ref, climb, l
         det = a11 * a22 - a12 * a21
         Phi_c = (a22 * vV - a12 * vg) / det
         de_c = (a11 * vg - a21 * vV) / det
-        Phi_c = min(max(Phi_c, Phi_lo), Phi_hi)  # hard saturation of the commands (MODEL.md §7)
+        Phi_c = min(max(Phi_c, Phi_lo), Phi_hi)  # hard saturation of the commands (docs/model.md)
         de_c = min(max(de_c, de_lo), de_hi)
         xd = f_plant(y[:12], np.array([Phi_c, de_c]), actuators=True)
         return np.concatenate([xd, [rV1, rV2, dV2, rg1, rg2, dg2, V - rV0, gam - rg0]])
@@ -310,7 +313,7 @@ def main(argv=None):
         default=None,
         help="scenario duration, s (default 400; --quick 40)",
     )
-    parser.add_argument("--quick", action="store_true", help="smoke run: n = 16, 40 s of S1")
+    parser.add_argument("--quick", action="store_true", help="smoke run: n = 16, 40 s of the climb")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient part")
     parser.add_argument(
         "--repeat-grad",
@@ -347,7 +350,8 @@ def main(argv=None):
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; {load()}"
     )
     print(
-        f"S1 parker_climb, {duration:g} s, C1 (seed 000 weights), hard saturation; ensemble n = {n}, "
+        f"parker_climb, {duration:g} s, FeedbackLinearization.parker2007 (default weights), hard "
+        f"saturation; ensemble n = {n}, "
         f"seed = {args.seed}: +-{100 * REL:g} % uniform, one factor each on "
         + ", ".join(f"{k} ({'/'.join(v)})" if len(v) > 1 else f"{k}" for k, v in GROUPS.items())
     )
@@ -429,7 +433,7 @@ def main(argv=None):
         lim = dict(scenario.limits)
         Phi_lo, Phi_hi = lim.get("Phi_min", Phi_lo), lim.get("Phi_max", Phi_hi)
         de_lo, de_hi = lim.get("de_min", de_lo), lim.get("de_max", de_hi)
-    # Per-state scales of hj.simulate (plant, then C1's controller state) -> per-component atol.
+    # Per-state scales of hj.simulate (plant, then the controller state) -> per-component atol.
     plant_names = rm.NumpyVehicle.state_names(nv_nominal, actuators=True)
     sc_plant = [STATE_SCALES[k.rstrip("0123456789")] for k in plant_names]
     xc_scale = ctrl.state_scale(None)

@@ -224,7 +224,8 @@ def loop_transfer(
             condition).
         solve_state: move the controller state from ``ctrl.init`` to the least-squares point
             where its derivative vanishes and it commands the trim inputs (sets error integrals
-            such as C1's); with ``False`` it stays at ``ctrl.init``.
+            such as those of Parker et al. 2007's feedback linearization); with ``False`` it stays
+            at ``ctrl.init``.
 
     Returns a :class:`LoopTransfer`: states = plant states then ``xc<i>`` (flattened controller
     state), ``D = 0``. Jitted; vmappable over vehicles and controllers (pass ``tp`` batched too,

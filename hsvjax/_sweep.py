@@ -1,6 +1,6 @@
 """Batch uncertainty sweeps: N closed-loop runs over sampled vehicles, chunked, resumable, on disk.
 
-``hj.sweep(veh, ctrl, scenario, model, n=3000, key=key, path="runs/s2_new_2pct")`` draws sample
+``hj.sweep(veh, ctrl, scenario, model, n=3000, key=key, path="runs/fpa_step_new_2pct")`` draws sample
 ``i`` of the uncertainty model from ``(key, i)`` only, flies the controller on the perturbed plant
 through the scenario, and writes the results to the folder ``path``:
 

@@ -190,10 +190,10 @@ def altitude_profile_vehicle(veh: Vehicle | None = None) -> Vehicle:
     """The nominal altitude-profile plant: ``veh`` (default ``three_mode``, the 50 %-fuel vehicle) with the canard
     ganged at the lift-cancelling ``k_ec = -C_L^de / C_L^dc`` and Sun et al.'s limits
     (Φ in [0.1, 1.2], δe within ±0.2618 rad). This is also the design vehicle of their controller."""
-    return altitude_profile(veh).apply_limits(_s3_base(veh))
+    return altitude_profile(veh).apply_limits(_altitude_profile_base(veh))
 
 
-def _s3_base(veh):
+def _altitude_profile_base(veh):
     return presets.three_mode() if veh is None else veh
 
 
@@ -223,7 +223,7 @@ def altitude_profile(
     ``V_step``: a speed-command step (ft/s) just after ``t_V_step`` (a scenario option; the paper's
     printed "2500 ft/s" does not fit this vehicle). The commands pass through the controller's
     prefilter."""
-    base = _s3_base(veh)
+    base = _altitude_profile_base(veh)
     k_ec = -float(base.CL_de) / float(base.CL_dc)
     limits = (
         ("k_ec", k_ec),

@@ -47,7 +47,7 @@ GAIN_NAMES = (
     "V_n",
 )
 
-SEED_GAINS = {
+SUN_GAINS = {
     "k_V": 2.0,
     "k_h": 1e-4,
     "k_gamma": 2.0,
@@ -93,7 +93,7 @@ conditions)."""
 
 
 GAIN_RANGES = {
-    **{k: (v / 4.0, 4.0 * v) for k, v in SEED_GAINS.items()},
+    **{k: (v / 4.0, 4.0 * v) for k, v in SUN_GAINS.items()},
     "c_V": (1.001, 2.0),
     "c_gamma": (1.001, 2.0),
     "c_alpha": (1.001, 2.0),
@@ -106,7 +106,7 @@ gain search (``hj.tuning.random_search(..., ranges=GAIN_RANGES)``)."""
 class AdaptiveBacksteppingGains(eqx.Module):
     """All gains and filter constants (arrays; names as in :data:`GAIN_NAMES`, units 1/s for the
     k's, a's; s for the τ's; the ε's in the units of their error: ft/s, rad, rad/s; V_n in ft/s).
-    Defaults: Sun et al.'s Section 4 values (:data:`SEED_GAINS`)."""
+    Defaults: Sun et al.'s Section 4 values (:data:`SUN_GAINS`)."""
 
     k_V: jax.Array
     k_h: jax.Array
@@ -145,7 +145,7 @@ class AdaptiveBacksteppingGains(eqx.Module):
                 f"AdaptiveBacksteppingGains: unknown gain(s) {unknown}; the gains are {GAIN_NAMES}."
             )
         for k in GAIN_NAMES:
-            setattr(self, k, jnp.asarray(gains.get(k, SEED_GAINS[k]), dtype=float))
+            setattr(self, k, jnp.asarray(gains.get(k, SUN_GAINS[k]), dtype=float))
 
     def __check_init__(self):
         for k in GAIN_NAMES:

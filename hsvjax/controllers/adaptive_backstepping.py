@@ -82,6 +82,8 @@ inequality).
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -95,7 +97,7 @@ from ._backstepping_parts import (  # noqa: F401  (re-exported)
     GAIN_BOUNDS,
     GAIN_NAMES,
     GAIN_RANGES,
-    SEED_GAINS,
+    SUN_GAINS,
     AdaptiveBacksteppingGains,
     AuxiliarySystem,
     BacksteppingState,
@@ -108,6 +110,18 @@ from ._backstepping_parts import (  # noqa: F401  (re-exported)
     _robust,
 )
 from .base import Controller
+
+
+def __getattr__(name):
+    # deprecated spellings, kept for one release
+    if name == "SEED_GAINS":
+        warnings.warn(
+            "hsvjax.controllers.adaptive_backstepping.SEED_GAINS is deprecated: use SUN_GAINS.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return SUN_GAINS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class AdaptiveBackstepping(Controller):

@@ -15,6 +15,7 @@ and the inner pitch-rate loop); build them with ``Hierarchical.new(veh)`` / ``Hi
 from __future__ import annotations
 
 import abc
+import warnings
 
 import equinox as eqx
 import jax
@@ -36,7 +37,7 @@ from ._hierarchical_model import (
 from .base import Controller
 
 __all__ = [
-    "SEED_GAINS",
+    "THESIS_GAINS",
     "HierarchicalGains",
     "HierarchicalTerms",
     "Hierarchical",
@@ -52,8 +53,20 @@ __all__ = [
     "fit_driver_functions",
 ]
 
-SEED_GAINS = (0.025, 0.46, 3.8, 5.31)
-"""The thesis' selected gains K1..K4 (its Table 4.3)."""
+THESIS_GAINS = (0.025, 0.46, 3.8, 5.31)
+"""The robustness thesis' selected gains K1..K4 (its Table 4.3; docs/references.md)."""
+
+
+def __getattr__(name):
+    # deprecated spellings, kept for one release
+    if name == "SEED_GAINS":
+        warnings.warn(
+            "hsvjax.controllers.hierarchical.SEED_GAINS is deprecated: use THESIS_GAINS.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return THESIS_GAINS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class HierarchicalGains(eqx.Module):
@@ -64,13 +77,15 @@ class HierarchicalGains(eqx.Module):
     K3: jax.Array
     K4: jax.Array
 
-    def __init__(self, K1=SEED_GAINS[0], K2=SEED_GAINS[1], K3=SEED_GAINS[2], K4=SEED_GAINS[3]):
+    def __init__(
+        self, K1=THESIS_GAINS[0], K2=THESIS_GAINS[1], K3=THESIS_GAINS[2], K4=THESIS_GAINS[3]
+    ):
         self.K1, self.K2, self.K3, self.K4 = (jnp.asarray(k, dtype=float) for k in (K1, K2, K3, K4))
 
     @classmethod
     def thesis(cls):
         """The thesis' K = (0.025, 0.46, 3.8, 5.31)."""
-        return cls(*SEED_GAINS)
+        return cls(*THESIS_GAINS)
 
 
 def _quadratic_root(A, B, C):

@@ -76,7 +76,7 @@ class ParameterVariation(NamedTuple):
     lost: tuple
 
 
-def _s7_setup(veh, ctrl, scenario):
+def _parameter_variation_setup(veh, ctrl, scenario):
     veh = _presets.parker2007() if veh is None else veh
     ctrl = FeedbackLinearization.parker2007(veh, integral=True) if ctrl is None else ctrl
     if scenario is None:
@@ -104,7 +104,7 @@ def parameter_variation(
     (one compilation). Returns a :class:`ParameterVariation`. For where the loss of stability
     begins, see :func:`stability_boundary`.
     """
-    veh, ctrl, scenario = _s7_setup(veh, ctrl, scenario)
+    veh, ctrl, scenario = _parameter_variation_setup(veh, ctrl, scenario)
     cases = tuple(cases)
     nominal = simulate(veh, ctrl, scenario, **sim_kwargs)
     results = tuple(simulate(c.apply(veh), ctrl, scenario, **sim_kwargs) for c in cases)
@@ -155,7 +155,7 @@ def stability_boundary(
     first (2 more runs) and ``ValueError`` is raised unless the loop holds at ``lo`` and is lost at
     ``hi``. Returns a :class:`StabilityBoundary`.
     """
-    veh, ctrl, scenario = _s7_setup(veh, ctrl, scenario)
+    veh, ctrl, scenario = _parameter_variation_setup(veh, ctrl, scenario)
     history = []
 
     def lost_at(s):
