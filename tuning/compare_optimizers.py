@@ -70,9 +70,10 @@ def design_conditions(size):
     raise SystemExit(f"unknown size {size}; choose from {SIZES}.")
 
 
-EVAL_CONDITIONS = [
-    hj.FlightCondition(mach=m, qbar=q) for m in (7.9, 9.0, 10.2) for q in (950.0, 1500.0, 2050.0)
-]
+#: (Mach, qbar) of the linear objective's evaluation points (FlightConditions are built when used:
+#: building arrays at import would start JAX's backend before the XLA settings of the simulation
+#: mode could be made)
+EVAL_POINTS = [(m, q) for m in (7.9, 9.0, 10.2) for q in (950.0, 1500.0, 2050.0)]
 
 
 class Setup:
@@ -108,7 +109,9 @@ class Setup:
                 vehs = self.model.sample_vehicles(
                     self.veh, jax.random.fold_in(jax.random.key(which), 1), self.args.ensemble
                 )
-            self._objs[which] = tu.linear_envelope_objective(c, vehs, EVAL_CONDITIONS)
+            self._objs[which] = tu.linear_envelope_objective(
+                c, vehs, [hj.FlightCondition(mach=m, qbar=q) for m, q in EVAL_POINTS]
+            )
         return self._objs[which]
 
     def problems(self, size, seed):
@@ -428,7 +431,7 @@ def main(argv=None):
 
 # --------------------------------------------------------------------- the simulation objective
 #: budgets (evaluation equivalents) of the simulation comparison, by problem size
-SIM_BUDGET = {4: 600, 30: 3000}
+SIM_BUDGET = {4: 300, 30: 1500}
 SIM_METHODS = ("adam", "cma-es", "random", "adam-warm", "cma-es-warm", "random-warm")
 SIM_LABELS = {
     "adam": "Adam",

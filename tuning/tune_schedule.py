@@ -1,25 +1,28 @@
 """Tune the envelope gain schedule end to end: a cheap linear warm start, then gradients through the
 nonlinear runs it must fly, then validation on held-out vehicles with hard saturation.
 
-    python3 tuning/tune_schedule.py                    # 31 parameters, about 30 min on 2 cores
+    python3 tuning/tune_schedule.py                    # 30 parameters
     python3 tuning/tune_schedule.py --small            # a quick look (minutes)
-    python3 tuning/tune_schedule.py --no-warm-start    # the simulation stage from the Bryson weights
+    python3 tuning/tune_schedule.py --warm-start       # stage 1 first: the linear objective
 
 The schedule: an LQI designed on the exact linearization at six (Mach, q-bar) design points of
 Parker et al. 2007's climb envelope (Mach 8, 9, 10 at 1000 and 2000 psf), interpolated by a
-normalised Gaussian radial basis, with back-calculation anti-windup on its error integrators
+normalised Gaussian radial basis, with back-calculation anti-windup (1/s) on its error integrators
 (``hj.tuning.default_schedule``). Its parameters: per design point the log10 multipliers of the
-Bryson weights of the two error integrals, the two commands and the speed (30), and the log10 of the
-anti-windup rate (1).
+Bryson weights of the two error integrals, the two commands and the speed (30); with
+``--tune-anti-windup`` also the log10 of the anti-windup rate (31).
 
-Stage 1 (``--linear-steps``): L-BFGS on the closed-form linear envelope objective with the actuator
-limits (``hj.tuning.linear_warm_start_objective``: no simulation, seconds). Stage 2 (``--steps``):
+Stage 1 (``--warm-start``, off by default: on this objective its optimum flies worse than the
+Bryson weights): L-BFGS on the closed-form linear envelope objective with the actuator limits
+(``hj.tuning.linear_warm_start_objective``: no simulation). Stage 2 (``--steps``):
 Adam through the simulations of the envelope runs (``hj.tuning.envelope_runs``: the climb, and 0.5 deg
 flight-path and 100 ft/s speed steps at Mach 8, 9 and 10) on a training ensemble of vehicles (+-5 %
 on mass, inertia and the main aerodynamic coefficients), smooth saturation, a penalty on commands
 beyond the operating limits, the departure barrier, and each run's error normalised by the starting
 schedule's (``hj.tuning.envelope_objective``). Reverse-mode gradients with checkpoints sized to the
-runs. The climb is trained on its first ``--train-climb`` seconds.
+runs. The climb is trained on its first ``--train-climb`` seconds. The training ensemble is the one
+of seed 0 of ``tuning/compare_optimizers.py --objective simulation`` (``--seed``), so the script
+shares its compiled programs (persistent compilation cache) and its objective.
 
 Validation flies every run in full, with hard saturation, on ``--held-out`` vehicles drawn from
 another key, for the Bryson schedule (no anti-windup; the untuned baseline), the starting schedule
@@ -48,23 +51,21 @@ def parse_args(argv=None):
     pos = lambda typ: lambda s: _positive(s, typ)
     p.add_argument("--steps", type=pos(int), default=100, help="Adam steps through the simulations")
     p.add_argument(
-        "--fixed-anti-windup",
+        "--tune-anti-windup",
         action="store_true",
-        help="keep the anti-windup rate at 1/s (30 parameters instead of 31)",
+        help="tune the anti-windup rate too (31 parameters instead of 30)",
     )
     p.add_argument("--lr", type=pos(float), default=0.05, help="Adam learning rate (log10 units)")
+    p.add_argument("--warm-start", action="store_true", help="stage 1 first: the linear warm start")
     p.add_argument(
-        "--linear-steps", type=int, default=60, help="L-BFGS steps of the linear warm start"
+        "--linear-steps", type=int, default=40, help="L-BFGS steps of the linear warm start"
     )
-    p.add_argument(
-        "--no-warm-start", action="store_true", help="skip stage 1 (start from Bryson's weights)"
-    )
-    p.add_argument("--train", type=pos(int), default=3, help="training vehicles")
+    p.add_argument("--train", type=pos(int), default=2, help="training vehicles")
     p.add_argument("--held-out", type=pos(int), default=6, help="held-out validation vehicles")
     p.add_argument(
-        "--train-climb", type=pos(float), default=200.0, help="seconds of the climb in training"
+        "--train-climb", type=pos(float), default=100.0, help="seconds of the climb in training"
     )
-    p.add_argument("--key", type=int, default=1, help="key of the training ensemble")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training ensemble")
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
     p.add_argument("--out", default="out/tune_schedule", help="output folder")
     args = p.parse_args(argv)
@@ -88,7 +89,6 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     import hsvjax as hj
 
-    hj.prefer_compile_speed()  # compiling the gradient of the seven runs is most of the job
     hj.prefer_single_thread()
     hj.prefer_native_loops()
     hj.enable_x64()
@@ -103,7 +103,7 @@ def main(argv=None):
     veh = hj.presets.parker2007()
     model = hj.uncertainty.scale_model(rel=0.05)
     n_train, n_held = (2, 2) if args.small else (args.train, args.held_out)
-    train = model.sample_vehicles(veh, jax.random.key(args.key), n_train)
+    train = model.sample_vehicles(veh, jax.random.fold_in(jax.random.key(args.seed), 1), n_train)
     held = model.sample_vehicles(veh, jax.random.key(10_000), n_held)
     if args.small:
         runs = tu.envelope_runs(
@@ -118,7 +118,7 @@ def main(argv=None):
     bryson = tu.default_schedule(veh, anti_windup=None)
     start = tu.default_schedule(veh)
     space = tu.scheduled_lqi_space(
-        start, anti_windup=None if args.fixed_anti_windup else (-2.0, 2.0)
+        start, anti_windup=(-2.0, 2.0) if args.tune_anti_windup else None
     )
     n_par = sum(int(np.size(v)) for v in space.params().values())
     print(
@@ -148,7 +148,7 @@ def main(argv=None):
     # stage 1: the linear warm start (weights only; the anti-windup rate stays)
     params = space.params()
     stage1 = dict(used=False, wall=0.0, evaluations=0.0)
-    if args.linear_steps and not args.no_warm_start:
+    if args.warm_start and args.linear_steps:
         t = time.perf_counter()
         lin_space = tu.scheduled_lqi_space(start)
         lin_obj = tu.linear_warm_start_objective(bryson, train)
