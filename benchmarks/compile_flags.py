@@ -3,7 +3,7 @@ LLVM IR emitters, ``--xla_cpu_use_fusion_emitters=false``) against XLA's default
 emitters), case by case.
 
     python benchmarks/compile_flags.py                     # all cases, 2 alternating repeats
-    python benchmarks/compile_flags.py --cases loop_margin s2_simulate --repeat 3
+    python benchmarks/compile_flags.py --cases loop_margin fpa_step_simulate --repeat 3
     python benchmarks/compile_flags.py --quick             # the two cheap cases, 1 repeat
 
 ``XLA_FLAGS`` is read once per process, so each measurement runs in a fresh child process (this
@@ -13,7 +13,7 @@ the medians are compared. Without a persistent compilation cache: every compile 
 * ``loop_margin``: the loop transfer of the hierarchical controller on the three-mode vehicle
   (trim, Jacobians, controller state solve) and the elevator loop's disk margin on 400
   frequencies (a notebook's design-study program; no ODE solve).
-* ``s2_simulate``: one γ-step simulation, hierarchical controller (compile, then the median of 15
+* ``fpa_step_simulate``: one γ-step simulation, hierarchical controller (compile, then the median of 15
   runs).
 * ``fl_reverse``: the reverse-mode gradient of a 4 s tracking cost of Parker et al.'s
   feedback-linearizing controller w.r.t. its outer-loop gains (the test suite's largest program).
@@ -32,8 +32,9 @@ import subprocess
 import sys
 import time
 
-CASES = ("loop_margin", "s2_simulate", "fl_reverse", "climb_ensemble")
-QUICK = ("loop_margin", "s2_simulate")
+CASES = ("loop_margin", "fpa_step_simulate", "fl_reverse", "climb_ensemble")
+QUICK = ("loop_margin", "fpa_step_simulate")
+OLD_CASES = {"s2_simulate": "fpa_step_simulate"}  # earlier names (deprecated)
 
 
 def _child(case: str) -> dict:
@@ -63,7 +64,7 @@ def _child(case: str) -> dict:
         if ts:
             out["run"] = statistics.median(ts)
 
-    if case in ("loop_margin", "s2_simulate"):
+    if case in ("loop_margin", "fpa_step_simulate"):
         three = hj.presets.three_mode()
         step = hj.scenarios.get("fpa_step", three)
         hier = hj.controllers.Hierarchical.new(three)
@@ -128,9 +129,17 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--cases", nargs="+", choices=CASES, default=None)
+    p.add_argument(
+        "--cases",
+        nargs="+",
+        choices=CASES,
+        default=None,
+        type=lambda c: OLD_CASES.get(c, c),  # an earlier name still works
+    )
     p.add_argument("--repeat", type=int, default=None, help="alternating repeats (default 2)")
-    p.add_argument("--quick", action="store_true", help="loop_margin and s2_simulate, 1 repeat")
+    p.add_argument(
+        "--quick", action="store_true", help="loop_margin and fpa_step_simulate, 1 repeat"
+    )
     p.add_argument("--child", choices=CASES, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     sys.path.insert(0, os.path.dirname(__file__))

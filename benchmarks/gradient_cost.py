@@ -47,7 +47,7 @@ def _problem(veh, scenario, ctrl, space, n_ensemble, rel, seed):
     return tu.Problem(space, ctrl, obj), veh, scenario, ctrl
 
 
-def s2_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
+def fpa_step_problem(n_ensemble: int, rel: float = 0.05, seed: int = 0):
     """The default problem of tuning/optimize_gains.py: the new hierarchical law's K1..K4 on the
     γ step, mean simulation cost over ``n_ensemble`` perturbed three-mode vehicles (smooth saturation)."""
     veh = hj.presets.get("three_mode")
@@ -61,7 +61,7 @@ def scheduled_problem(n_ensemble: int, machs, qbars, rel: float = 0.05, seed: in
     """The same γ-step problem with K1..K4 scheduled over (Mach, qbar) design points
     (:class:`hsvjax.controllers.ScheduledHierarchical`, 4 parameters per point): the many-parameter
     case (target: reverse mode ≤ 4x the evaluation for ≥ 30 parameters)."""
-    _, veh, scenario, base = s2_problem(1)
+    _, veh, scenario, base = fpa_step_problem(1)
     conds = [hj.FlightCondition(mach=m, qbar=q) for m in machs for q in qbars]
     ctrl = ScheduledHierarchical.from_points(base, veh, conds)
     space = tu.scheduled_hierarchical_space(ctrl)
@@ -187,7 +187,7 @@ def main(argv=None):
             args.ensemble, (9.5, 10.0, 10.5, 11.0), (1200.0, 1800.0)
         )
     else:
-        problem, veh, scenario, ctrl = s2_problem(args.ensemble)
+        problem, veh, scenario, ctrl = fpa_step_problem(args.ensemble)
     params = problem.space.params()
     n_par = sum(int(v.size) for v in params.values())
     target = 4.0 if n_par >= 30 else 2.5

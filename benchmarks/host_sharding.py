@@ -2,7 +2,7 @@
 ensemble split over the host's cores as JAX devices (``--xla_force_host_platform_device_count``;
 a vmap whose member axis is sharded over a one-axis mesh), in one process.
 
-    python benchmarks/host_sharding.py                 # S2 γ step, 32 vehicles, 2 devices
+    python benchmarks/host_sharding.py                 # the fpa_step γ step, 32 vehicles, 2 devices
     python benchmarks/host_sharding.py --n 64 --devices 2 --repeat 2
 
 The flag must be set before JAX starts, so this script sets ``XLA_FLAGS`` itself (before importing

@@ -1,12 +1,13 @@
-"""Sweep at scale: an N-sample S2 uncertainty sweep (``hj.sweep``) on this machine's CPUs, against a
-per-sample scipy ``solve_ivp`` loop of the same closed loop measured on a subset, in the same process.
+"""Sweep at scale: an N-sample uncertainty sweep of the thesis' γ step (``hj.sweep``) on this
+machine's CPUs, against a per-sample scipy ``solve_ivp`` loop of the same closed loop measured on a
+subset, in the same process.
 
     python benchmarks/sweep_scale.py                       # n = 100,000 (the target case)
     python benchmarks/sweep_scale.py --n 2000 --n-scipy 6  # a short run
     python benchmarks/sweep_scale.py --n 20000 --dask-workers 2
 
 What runs: plant ``three_mode`` perturbed by ``hj.uncertainty.table_5_1(--level)``, scenario
-``fpa_step`` (7 s, 141 saved points), controller ``--controller`` (``new``: seed gains; ``original``:
+``fpa_step`` (7 s, 141 saved points), controller ``--controller`` (``new``: the thesis' gains; ``original``:
 K2 = 0.03), hard saturation, Tsit5 rtol = atol = 1e-7 on the scaled state (the library defaults).
 The sweep writes its chunks to ``--path`` (deleted first).
 
@@ -15,7 +16,7 @@ The sweep writes its chunks to ``--path`` (deleted first).
   includes its own nominal run (one extra chunk) and all file writes.
 * scipy: for the first ``--n-scipy`` samples, the trim (``hj.trim``, jitted) and
   ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-7, per-component atol 1e-7 × the library's state
-  scales, max step 0.05 s as S2) of the closed loop, with the same departure rule as the library
+  scales, max step 0.05 s as the scenario) of the closed loop, with the same departure rule as the library
   (terminal event: α outside the vehicle's fit envelope). **The right-hand side is the library's
   closed-loop vector field (plant + hierarchical controller) jitted with JAX and called from Python**
   — there is no independent numpy transcription of the hierarchical controllers — so the baseline
@@ -147,7 +148,7 @@ def main(argv=None):
     model = hj.uncertainty.table_5_1(args.level)
     key = jax.random.key(args.seed)
     print(
-        f"hsvjax sweep benchmark: S2 fpa_step, {args.controller} controller, Table 5.1 {args.level}, n = {args.n}, "
+        f"hsvjax sweep benchmark: fpa_step, {args.controller} controller, Table 5.1 {args.level}, n = {args.n}, "
         f"chunk {args.chunk_size}, batch {args.batch_size}; jax {jax.__version__}, {os.cpu_count()} CPUs; {load()}"
     )
     client = None

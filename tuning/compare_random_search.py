@@ -1,7 +1,7 @@
 """Fair comparison of gradient-based tuning against the robustness thesis-style random search.
 
     python3 tuning/compare_random_search.py                       # all cases, 3 seeds
-    python3 tuning/compare_random_search.py --cases s2-new --seeds 5 --budget-scale 2
+    python3 tuning/compare_random_search.py --cases fpa-new --seeds 5 --budget-scale 2
 
 Same controller, objective and training ensemble for both methods (per seed a fresh training
 ensemble; both methods see the same one). The budget is counted in *evaluation equivalents*: one
@@ -13,12 +13,16 @@ validated on a held-out ensemble (for the Lyapunov criterion: a finer condition 
 
 Cases:
   lyapunov-original  the thesis' original law, K1..K4 on its Lyapunov criterion (smooth penalties),
-                     Table 4.2 ranges (how the seed chose its gains); gradient = 5 % random starts
+                     Table 4.2 ranges (how the thesis chose its gains); gradient = 5 % random starts
                      then Adam (the criterion is multimodal).
-  s2-new, s2-original  the thesis' laws on the γ step's simulation cost, ensemble mean over ±5 % vehicles,
-                     wider gain ranges than Table 4.2; gradient = Adam from the seed's gains.
-  s1-c1              Parker et al.'s feedback linearization on the climb (first ``--s1-duration`` s) through its LQR weights
-                     (log-scaled, differentiable Riccati), ±5 % ensemble.
+  fpa-new, fpa-original  the thesis' laws on the γ step's simulation cost, ensemble mean over ±5 % vehicles,
+                     wider gain ranges than Table 4.2; gradient = Adam from the thesis' gains.
+  climb-feedback-linearization  Parker et al.'s (2007) feedback linearization on the climb (first
+                     ``--climb-duration`` s) through its LQR weights (log-scaled, differentiable
+                     Riccati), ±5 % ensemble.
+
+The earlier case names ``s2-new``, ``s2-original``, ``s1-c1`` and the option ``--s1-duration`` are
+still accepted (deprecated), also in a ``--merge`` file.
 """
 
 from __future__ import annotations
@@ -38,14 +42,28 @@ import hsvjax as hj
 from hsvjax import tuning as tu
 from hsvjax.controllers import FeedbackLinearization, Hierarchical
 
-CASES = ("lyapunov-original", "s2-new", "s2-original", "s1-c1")
+CASES = ("lyapunov-original", "fpa-new", "fpa-original", "climb-feedback-linearization")
+# the earlier names of the cases (deprecated, kept for one release)
+OLD_CASES = {
+    "s2-new": "fpa-new",
+    "s2-original": "fpa-original",
+    "s1-c1": "climb-feedback-linearization",
+}
 # what the plot and the table call each case
 TITLES = {
     "lyapunov-original": "original hierarchical law, the thesis' Lyapunov criterion",
-    "s2-new": "new hierarchical law, 1° γ step",
-    "s2-original": "original hierarchical law, 1° γ step",
-    "s1-c1": "Parker et al. (2007) feedback linearization, climb",
+    "fpa-new": "new hierarchical law, 1° γ step",
+    "fpa-original": "original hierarchical law, 1° γ step",
+    "climb-feedback-linearization": "Parker et al. (2007) feedback linearization, climb",
 }
+
+
+def _case_name(case: str) -> str:
+    """``case`` under its current name (an earlier name is mapped, with a note on stderr)."""
+    if case in OLD_CASES:
+        print(f"case {case!r} is now called {OLD_CASES[case]!r}", file=sys.stderr)
+        return OLD_CASES[case]
+    return case
 
 
 def setup(case, args, seed):
@@ -59,16 +77,16 @@ def setup(case, args, seed):
         prob = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 3)))
         val = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 4)))
         return prob, val, dict(starts_frac=0.05, lr=0.1), 100
-    if case in ("s2-new", "s2-original"):
+    if case in ("fpa-new", "fpa-original"):
         veh = hj.presets.three_mode()
         sc = hj.scenarios.get("fpa_step")
-        ctrl = Hierarchical.new(veh) if case == "s2-new" else Hierarchical.original(veh)
+        ctrl = Hierarchical.new(veh) if case == "fpa-new" else Hierarchical.original(veh)
         space = tu.hierarchical_space(ctrl, bounds=tu.HIERARCHICAL_WIDE)
         n = args.ensemble
-    elif case == "s1-c1":
+    elif case == "climb-feedback-linearization":
         veh = hj.presets.parker2007()
         sc = hj.scenarios.get("parker_climb").with_duration(
-            args.s1_duration, n_save=int(args.s1_duration) + 1
+            args.climb_duration, n_save=int(args.climb_duration) + 1
         )
         ctrl = FeedbackLinearization.parker2007(veh)
         space = tu.feedback_linearization_space(veh)
@@ -166,7 +184,7 @@ def run_case(case, args):
             flush=True,
         )
         runs.append(row)
-    # starting point (the seed's gains) for reference
+    # starting point (the initial gains) for reference
     g0 = {k: np.asarray(v) for k, v in prob0.space.initial.items()}
     return dict(
         case=case,
@@ -228,7 +246,7 @@ def plot(results, path):
         for m, c in (("random", "C3"), ("gradient", "C0")):
             runs = [(run[m]["units"], run[m]["best"]) for run in r["runs"]]
             hj.plotting.budget_curve(ax, runs, r["budget"], color=c, label=m)
-        ax.axhline(r["initial"], color="0.4", ls=":", label="seed's gains")
+        ax.axhline(r["initial"], color="0.4", ls=":", label="initial gains")
         ax.set_title(TITLES.get(r["case"], r["case"]), fontsize=10)
         ax.set_xlabel("budget used (objective-evaluation equivalents)")
         ax.set_ylabel("best cost so far")
@@ -252,7 +270,19 @@ def main(argv=None):
         help="training vehicles (the γ step cases; the climb uses one fewer)",
     )
     p.add_argument("--held-out", type=int, default=8, help="held-out validation vehicles")
-    p.add_argument("--s1-duration", type=float, default=100.0)
+    p.add_argument(
+        "--climb-duration",
+        type=float,
+        default=100.0,
+        help="seconds of the climb simulated in the climb case (default 100)",
+    )
+    p.add_argument(  # the earlier spelling (deprecated)
+        "--s1-duration",
+        dest="climb_duration",
+        type=float,
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )
     p.add_argument("--out", default="out/compare")
     p.add_argument(
         "--merge",
@@ -273,8 +303,10 @@ def main(argv=None):
     if args.merge:
         with open(args.merge) as f:
             results = json.load(f)
+        for r in results:
+            r["case"] = OLD_CASES.get(r["case"], r["case"])
     for case in args.cases.split(","):
-        results.append(run_case(case.strip(), args))
+        results.append(run_case(_case_name(case.strip()), args))
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump(results, f)
         with open(os.path.join(args.out, "table.md"), "w") as f:

@@ -209,7 +209,8 @@ def plot_convergence(result, path, n_starts=0):
     plt.close(fig)
 
 
-CONTROLLERS = ("new", "original", "feedback_linearization", "c1", "backstepping", "output_feedback")
+CONTROLLERS = ("new", "original", "feedback_linearization", "backstepping", "output_feedback")
+OLD_CONTROLLERS = {"c1": "feedback_linearization"}  # earlier names (deprecated, still accepted)
 OBJECTIVES = ("mean", "cvar", "nominal", "lyapunov")
 #: the files of one finished set (before_after.png only with a simulation objective)
 SET_FILES = (
@@ -263,8 +264,9 @@ def parse_args(argv=None):
         "--controller",
         default="new",
         choices=CONTROLLERS,
+        type=lambda c: OLD_CONTROLLERS.get(c, c),
         help="new | original (the thesis' hierarchical laws) | feedback_linearization (Parker et al."
-        " 2007; c1 is accepted too) | backstepping (Sun et al.'s adaptive backstepping, altitude_profile)"
+        " 2007) | backstepping (Sun et al.'s adaptive backstepping, altitude_profile)"
         " | output_feedback (Hou et al. 2015's output-feedback DSC, climb_output_feedback)",
     )
     p.add_argument(
@@ -360,8 +362,6 @@ def parse_args(argv=None):
         "hj.prefer_native_loops(): each small solver loop compiles to one native function)",
     )
     args = p.parse_args(argv)
-    if args.controller == "c1":  # the earlier name
-        args.controller = "feedback_linearization"
     # flags that would be ignored are refused (a run must be the one asked for)
     if args.objective == "lyapunov":
         if args.controller not in ("new", "original"):
