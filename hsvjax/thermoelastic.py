@@ -10,7 +10,7 @@ Plain maths (pure, differentiable ``jnp`` functions) plus three small data Modul
   of the free–free modes of this model family in rad/s (and 24 Hz would be far too stiff for a
   100 ft titanium-framed vehicle), so they are used as rad/s. The interpolant is the monotone
   piecewise-cubic Hermite one (Fritsch–Carlson, as ``scipy.interpolate.PchipInterpolator``):
-  C1, no overshoot, and held constant (clamped) outside 300–700 °F.
+  continuously differentiable, no overshoot, and held constant (clamped) outside 300–700 °F.
 * :func:`temperature_profile` -- the nose and tail temperatures of their eq. 46:
   ``T_nose = 675 - 225 cos(pi t / 10)``, ``T_tail = 450 - 350 cos(pi t / 3)`` where that is below
   ``T_nose``, else ``T_nose`` (the tail is never hotter than the nose).
