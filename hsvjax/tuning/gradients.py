@@ -95,7 +95,10 @@ class Reverse(AbstractGradientMode):
     stored; give about the number of steps the run takes (``Simulation.num_steps``, or
     :func:`checkpoints_for`) and nothing is recomputed (memory: one solver state per checkpoint and ensemble member). Default None:
     diffrax's choice, about ``sqrt(2 max_steps)`` checkpoints, which for a run of a few thousand
-    steps under a ``max_steps`` of 20,000 recomputes the forward pass several times."""
+    steps under a ``max_steps`` of 20,000 recomputes the forward pass several times. With
+    ``checkpoints=None`` in a process whose ``XLA_FLAGS`` carry :func:`hsvjax.prefer_native_loops`'s
+    flag, :meth:`prepare` warns (the recomputation can then give a wrong gradient); that warning is
+    the only place the gradient modes read process state, and it changes no result."""
 
     checkpoints: int | None = None
 
