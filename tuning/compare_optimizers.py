@@ -413,6 +413,7 @@ def main(argv=None):
             raise SystemExit(
                 "CMA-ES needs the cma package: pip install cma (or pass --no-cma)."
             ) from None
+    hj.prefer_sequential_scheduler()  # before the first computation
     hj.enable_x64()
     os.makedirs(args.out, exist_ok=True)
     setup = Setup(args)

@@ -89,6 +89,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     import hsvjax as hj
 
+    hj.prefer_sequential_scheduler()  # before the first computation (XLA reads its flags once)
     hj.prefer_single_thread()
     hj.prefer_native_loops()
     hj.enable_x64()
