@@ -397,12 +397,22 @@ def main(argv=None):
         default=100.0,
         help="simulation: seconds of the climb in the training runs",
     )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="RESULTS_JSON",
+        help="simulation: merge the seeds of several runs' results.json (e.g. seeds run in "
+        "parallel processes) into --out, and print the table",
+    )
     p.add_argument("--out", default=None, help="default out/compare_optimizers[_simulation]")
     args = p.parse_args(argv)
     if args.out is None:
         suffix = "" if args.objective == "linear" else "_simulation"
         args.out = f"out/compare_optimizers{suffix}"
     if args.objective == "simulation":
+        if args.merge:
+            return simulation_merge(args)
         return simulation_main(args)
     if args.small:
         args.budget_scale, args.seeds = 0.3 * args.budget_scale, min(args.seeds, 2)
@@ -432,7 +442,7 @@ def main(argv=None):
 
 # --------------------------------------------------------------------- the simulation objective
 #: budgets (evaluation equivalents) of the simulation comparison, by problem size
-SIM_BUDGET = {4: 300, 30: 1500}
+SIM_BUDGET = {4: 300, 30: 1200}
 SIM_METHODS = ("adam", "cma-es", "random", "adam-warm", "cma-es-warm", "random-warm")
 SIM_LABELS = {
     "adam": "Adam",
@@ -587,18 +597,21 @@ def run_simulation_size(setup, size, args):
         loss_j = eqx.filter_jit(lambda p, a: eqx.combine(a, static).loss(p))
         loss = lambda p: loss_j(p, arrays)
         row = dict(seed=seed, initial=float(loss(space.params())))
-        # the linear warm start, charged its wall time in evaluations of this objective
-        t = time.perf_counter()
+        # the linear warm start, charged its wall time in evaluations of this objective (the
+        # second of two identical runs: compiled once, as the simulation objective is)
         lin_space = tu.scheduled_lqi_space(c, states=() if size == 4 else ("V",))
-        lin = tu.optimize(
-            tu.Problem(lin_space, c, tu.linear_warm_start_objective(c, train)),
-            optax.lbfgs(),
-            steps=args.warm_steps,
-            progress=False,
-            patience=10**6,
-            gradient=tu.Reverse(),
-        )
-        t_warm = time.perf_counter() - t
+        lin_prob = tu.Problem(lin_space, c, tu.linear_warm_start_objective(c, train))
+        for _ in range(2):
+            t = time.perf_counter()
+            lin = tu.optimize(
+                lin_prob,
+                optax.lbfgs(),
+                steps=args.warm_steps,
+                progress=False,
+                patience=10**6,
+                gradient=tu.Reverse(),
+            )
+            t_warm = time.perf_counter() - t
         warm_charge = t_warm / t_eval
         warm_gains = {**g0, **{k: np.asarray(v) for k, v in lin.gains.items() if k in g0}}
         row["warm"] = dict(
@@ -741,6 +754,29 @@ def simulation_plot(results, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def simulation_merge(args):
+    """Merge the seeds of several simulation results files, by problem size."""
+    by_size: dict = {}
+    for path in args.merge:
+        with open(path) as f:
+            for r in json.load(f):
+                if r["size"] in by_size:
+                    by_size[r["size"]]["runs"].extend(r["runs"])
+                else:
+                    by_size[r["size"]] = r
+    results = [by_size[k] for k in sorted(by_size)]
+    for r in results:
+        r["runs"].sort(key=lambda run: run["seed"])
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump(results, f)
+    with open(os.path.join(args.out, "table.md"), "w") as f:
+        f.write(simulation_table(results) + "\n")
+    simulation_plot(results, os.path.join(args.out, "convergence.png"))
+    print(simulation_table(results))
+    return 0
 
 
 def simulation_main(args):
