@@ -394,7 +394,7 @@ def main(argv=None):
     p.add_argument(
         "--train-climb",
         type=float,
-        default=100.0,
+        default=200.0,
         help="simulation: seconds of the climb in the training runs",
     )
     p.add_argument(
@@ -442,7 +442,7 @@ def main(argv=None):
 
 # --------------------------------------------------------------------- the simulation objective
 #: budgets (evaluation equivalents) of the simulation comparison, by problem size
-SIM_BUDGET = {4: 300, 30: 1200}
+SIM_BUDGET = {4: 300, 30: 1000}
 SIM_METHODS = ("adam", "cma-es", "random", "adam-warm", "cma-es-warm", "random-warm")
 SIM_LABELS = {
     "adam": "Adam",

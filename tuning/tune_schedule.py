@@ -49,7 +49,7 @@ def parse_args(argv=None):
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     pos = lambda typ: lambda s: _positive(s, typ)
-    p.add_argument("--steps", type=pos(int), default=100, help="Adam steps through the simulations")
+    p.add_argument("--steps", type=pos(int), default=150, help="Adam steps through the simulations")
     p.add_argument(
         "--tune-anti-windup",
         action="store_true",
@@ -63,7 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--train", type=pos(int), default=2, help="training vehicles")
     p.add_argument("--held-out", type=pos(int), default=6, help="held-out validation vehicles")
     p.add_argument(
-        "--train-climb", type=pos(float), default=100.0, help="seconds of the climb in training"
+        "--train-climb", type=pos(float), default=200.0, help="seconds of the climb in training"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the training ensemble")
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
