@@ -398,6 +398,12 @@ def main(argv=None):
         help="simulation: seconds of the climb in the training runs",
     )
     p.add_argument(
+        "--methods",
+        type=lambda t: tuple(t.split(",")),
+        default=SIM_METHODS,
+        help=f"simulation: the methods, from {','.join(SIM_METHODS)}",
+    )
+    p.add_argument(
         "--merge",
         nargs="+",
         default=None,
@@ -411,6 +417,9 @@ def main(argv=None):
         suffix = "" if args.objective == "linear" else "_simulation"
         args.out = f"out/compare_optimizers{suffix}"
     if args.objective == "simulation":
+        bad = [m for m in args.methods if m not in SIM_METHODS]
+        if bad:
+            p.error(f"--methods: unknown {bad}; choose from {','.join(SIM_METHODS)}")
         if args.merge:
             return simulation_merge(args)
         return simulation_main(args)
@@ -570,7 +579,7 @@ def _best_gains_at(units, costs, gains, limit):
     return gains[int(np.argmin(c))]
 
 
-def run_simulation_size(setup, size, args):
+def run_simulation_size(setup, size, args, partial=None):
     c, space = setup.ctrl(size)
     prob0, _ = setup.problem(size, args.seed_offset)
     n_par = sum(int(np.size(v)) for v in space.params().values())
@@ -584,12 +593,22 @@ def run_simulation_size(setup, size, args):
         f"{time.perf_counter() - t:.0f} s with compilation); budget {budget} evaluations",
         flush=True,
     )
+    _size_header = dict(
+        size=size,
+        n_params=n_par,
+        n_points=c.n_points,
+        budget=budget,
+        ratio=ratio,
+        t_eval=t_eval,
+        checkpoints=gradient.checkpoints,
+    )
     val = setup.validated(size)
     val_arrays, val_static = eqx.partition(val, eqx.is_array)
     val_j = eqx.filter_jit(lambda p, a: eqx.combine(a, val_static).loss(p))
     validate = lambda g: float(val_j(space.params(g), val_arrays))
     g0 = {k: np.asarray(v) for k, v in space.initial.items()}
     v0 = validate(g0)
+    _size_header["initial_validated"] = v0
     runs = []
     for seed in range(args.seed_offset, args.seed_offset + args.seeds):
         prob, train = setup.problem(size, seed)
@@ -618,8 +637,10 @@ def run_simulation_size(setup, size, args):
             wall=t_warm, charge=warm_charge, cost=float(loss(space.params(warm_gains)))
         )
         traces = {}
+        row["methods"] = traces
+        runs.append(row)
         opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.sim_lr))
-        for name in SIM_METHODS:
+        for name in [m for m in SIM_METHODS if m in args.methods]:
             warm = name.endswith("-warm")
             offset = warm_charge if warm else 0.0
             left = budget - offset
@@ -676,8 +697,8 @@ def run_simulation_size(setup, size, args):
                 f"({wall:.0f} s)",
                 flush=True,
             )
-        row["methods"] = traces
-        runs.append(row)
+            if partial is not None:  # what has run so far survives an interruption
+                partial(dict(_size_header, runs=runs))
     return dict(
         size=size,
         n_params=n_par,
@@ -794,8 +815,13 @@ def simulation_main(args):
         else [4, 30]
     )
     results = []
+
+    def save(r):
+        with open(os.path.join(args.out, "results.json"), "w") as f:
+            json.dump(results + [r], f)
+
     for size in sizes:
-        results.append(run_simulation_size(setup, size, args))
+        results.append(run_simulation_size(setup, size, args, partial=save))
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump(results, f)
         with open(os.path.join(args.out, "table.md"), "w") as f:
