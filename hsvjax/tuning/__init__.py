@@ -32,9 +32,11 @@ from .envelope import envelope_runs as envelope_runs
 from .envelope import gamma_step as gamma_step
 from .envelope import linear_warm_start_objective as linear_warm_start_objective
 from .envelope import normalised_rms as normalised_rms
+from .envelope import run_limits as run_limits
 from .envelope import run_scales as run_scales
 from .envelope import speed_step as speed_step
 from .envelope import validate as validate
+from .envelope import with_run_limits as with_run_limits
 from .goals import AtLeast as AtLeast
 from .goals import AtMost as AtMost
 from .goals import DiskMarginGoal as DiskMarginGoal
