@@ -137,33 +137,7 @@ def unflat(x, template, names):
 
 def cma_es(prob, budget, seed, loss, sigma0=1.0):
     """CMA-ES on the unconstrained parameters; returns (history costs, best-so-far, gains list, wall)."""
-    import cma
-
-    p0 = prob.space.params()
-    names = prob.space.free
-    x0 = flat(p0, names)
-    es = cma.CMAEvolutionStrategy(
-        x0, sigma0, {"seed": seed + 1, "verbose": -9, "maxfevals": budget}
-    )
-    costs, best, gains = [], [], []
-    b = np.inf
-    t0 = time.perf_counter()
-    while len(costs) < budget and not es.stop():
-        xs = es.ask()
-        fs = []
-        for x in xs:
-            if len(costs) >= budget:
-                fs.append(np.inf)
-                continue
-            f = float(loss(unflat(x, p0, names)))
-            f = f if np.isfinite(f) else 1e6
-            fs.append(f)
-            costs.append(f)
-            b = min(b, f)
-            best.append(b)
-            gains.append(x)
-        es.tell(xs, fs)
-    return costs, best, gains, time.perf_counter() - t0
+    return _cma_from(prob, prob.space.params(), budget, seed, loss, sigma0)
 
 
 def _trace(units, result, wall):
@@ -247,13 +221,10 @@ def run_size(setup, size, args):
                     np.asarray(c_best),
                     t_cm,
                 )
-                gl = None
+                gl = c_x  # the gains of every candidate
             c_in = np.where(u <= budget + 1e-9, costs, np.inf)
             i = int(np.argmin(c_in))
-            if gl is None:
-                gains = prob.space.gains(unflat(c_x[i], prob.space.params(), prob.space.free))
-            else:
-                gains = gl[i]
+            gains = gl[i]
             gains = {k: np.asarray(v) for k, v in gains.items()}
             row[name] = dict(
                 units=u.tolist(),
