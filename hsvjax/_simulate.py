@@ -65,6 +65,17 @@ class SimResult(eqx.Enumeration):
     nan_gains = "the controller's gains or design data contain NaN"
 
 
+_RESULT_NAMES = (
+    "successful",
+    "departed",
+    "max_steps_reached",
+    "trim_failed",
+    "solver_failed",
+    "nonphysical_vehicle",
+    "nan_gains",
+)
+
+
 class Simulation(eqx.Module):
     """A simulated trajectory on the save grid ``ts`` (s).
 
@@ -90,6 +101,15 @@ class Simulation(eqx.Module):
     @property
     def ok(self):
         return self.result == SimResult.successful
+
+    @property
+    def status(self):
+        """The outcome by name: ``"successful"``, ``"departed"``, ``"max_steps_reached"``, ...
+        (a ``str`` for one run, a numpy array of them for an ensemble; :class:`SimResult` lists
+        them with their meanings, ``SimResult[res.result]`` gives the message)."""
+        hits = [np.asarray(self.result == getattr(SimResult, n)) for n in _RESULT_NAMES]
+        out = np.select(hits, _RESULT_NAMES, default="unknown")
+        return str(out) if out.ndim == 0 else out
 
     @property
     def gamma(self):

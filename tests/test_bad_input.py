@@ -250,6 +250,13 @@ def test_ensemble_flags_max_steps_nan_gains_and_nonphysical_plants(ensemble):
         CODE["nonphysical_vehicle"],
         CODE["nonphysical_vehicle"],
     ]
+    # and by name, member by member
+    assert list(ensemble.status) == [
+        "max_steps_reached",
+        "nan_gains",
+        "nonphysical_vehicle",
+        "nonphysical_vehicle",
+    ]
 
 
 def test_run_stopped_by_max_steps_has_nan_after_its_end(ensemble, climb):

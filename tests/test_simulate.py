@@ -103,6 +103,7 @@ def test_open_loop_matches_scipy_dop853(open_loop_case):
     veh, ctrl, scen = open_loop_case
     res = hj.simulate(veh, ctrl, scen, rtol=1e-10, atol=1e-10)
     assert bool(res.ok), hj.SimResult[res.result]
+    assert res.status == "successful"
     ys, unravel = _scipy_reference(veh, ctrl, scen, res.ts)
     assert _relative_error(res, ys, unravel) < 1e-6
     # the doublet really moved the vehicle

@@ -369,6 +369,13 @@ def main(argv=None):
         help="simulation: seconds of the climb in the training runs",
     )
     p.add_argument(
+        "--worst-run-power",
+        type=float,
+        default=1.0,
+        help="simulation: the power mean's exponent over the runs (hj.tuning.PowerMean), in "
+        "training and validation; 1 is the mean",
+    )
+    p.add_argument(
         "--methods",
         type=lambda t: tuple(t.split(",")),
         default=SIM_METHODS,
@@ -450,6 +457,7 @@ class SimSetup:
         self.train_runs = tu.envelope_runs(self.veh, climb_duration=args.train_climb)
         self.runs = tu.envelope_runs(self.veh)
         self.held = self.model.sample_vehicles(self.veh, jax.random.key(10_000), args.held_out)
+        self.over_runs = tu.PowerMean(args.worst_run_power)
         self._ctrl, self._val = {}, {}
 
     def ctrl(self, size):
@@ -468,9 +476,10 @@ class SimSetup:
             self.veh, jax.random.fold_in(jax.random.key(seed), 1), self.args.ensemble
         )
         scales = tu.run_scales(c, self.train_runs, train)
-        return tu.Problem(
-            space, c, tu.envelope_objective(self.train_runs, train, scales=scales)
-        ), train
+        obj = tu.envelope_objective(
+            self.train_runs, train, scales=scales, over_runs=self.over_runs
+        )
+        return tu.Problem(space, c, obj), train
 
     def validated(self, size):
         """The held-out problem (hard saturation, full runs); its objective is 1 per run at the
@@ -479,7 +488,12 @@ class SimSetup:
             c, space = self.ctrl(size)
             scales = tu.run_scales(c, self.runs, self.held, saturation="hard")
             obj = tu.envelope_objective(
-                self.runs, self.held, scales=scales, saturation="hard", max_steps=60_000
+                self.runs,
+                self.held,
+                scales=scales,
+                saturation="hard",
+                max_steps=60_000,
+                over_runs=self.over_runs,
             )
             self._val[size] = tu.Problem(space, c, obj)
         return self._val[size]
@@ -776,6 +790,10 @@ def simulation_main(args):
         raise SystemExit(
             "--objective simulation compares with CMA-ES: install cma (pip install cma)."
         )
+    # before the first computation (XLA reads its flags once): as tuning/tune_schedule.py runs
+    hj.prefer_sequential_scheduler()
+    hj.prefer_single_thread()
+    hj.prefer_native_loops()
     hj.enable_x64()
     hj.enable_compilation_cache()
     os.makedirs(args.out, exist_ok=True)

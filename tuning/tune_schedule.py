@@ -65,6 +65,13 @@ def parse_args(argv=None):
     p.add_argument(
         "--train-climb", type=pos(float), default=200.0, help="seconds of the climb in training"
     )
+    p.add_argument(
+        "--worst-run-power",
+        type=pos(float),
+        default=1.0,
+        help="the runs' costs (each a ratio to the start's) are aggregated by their power mean "
+        "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the training ensemble")
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
     p.add_argument("--out", default="out/tune_schedule", help="output folder")
@@ -132,7 +139,9 @@ def main(argv=None):
     # the objective: each run's error normalised by the starting schedule's
     t = time.perf_counter()
     scales = tu.run_scales(start, train_runs, train)
-    obj = tu.envelope_objective(train_runs, train, scales=scales)
+    obj = tu.envelope_objective(
+        train_runs, train, scales=scales, over_runs=tu.PowerMean(args.worst_run_power)
+    )
     prob = tu.Problem(space, start, obj)
     print(f"run scales (starting schedule, training vehicles): {time.perf_counter() - t:.0f} s")
     for name, s in scales.items():

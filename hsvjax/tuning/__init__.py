@@ -84,6 +84,7 @@ from .problem import Problem as Problem
 from .risk import AbstractRisk as AbstractRisk
 from .risk import CVaR as CVaR
 from .risk import Mean as Mean
+from .risk import PowerMean as PowerMean
 from .risk import WorstCase as WorstCase
 from .risk import cvar as cvar
 from .schedules import CommandLimits as CommandLimits

@@ -1,7 +1,8 @@
 """Risk measures: how a cost over an ensemble of vehicles is aggregated into one number.
 
 Each is an equinox Module called on the per-member costs: :class:`Mean`, :class:`CVaR` (the mean of
-the worst ``1 - beta`` share) and :class:`WorstCase`. Pass one as ``risk=`` to
+the worst ``1 - beta`` share), :class:`PowerMean` (a smooth blend of the mean and the worst) and
+:class:`WorstCase`. Pass one as ``risk=`` to
 :class:`hsvjax.tuning.Ensemble` (or to a tuning goal); write your own by subclassing
 :class:`AbstractRisk`.
 """
@@ -14,7 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["AbstractRisk", "Mean", "CVaR", "WorstCase", "cvar"]
+__all__ = ["AbstractRisk", "Mean", "CVaR", "PowerMean", "WorstCase", "cvar"]
 
 
 class AbstractRisk(eqx.Module):
@@ -46,6 +47,29 @@ class CVaR(AbstractRisk):
 
     def __call__(self, costs):
         return _cvar(jnp.asarray(costs), self.beta)
+
+
+class PowerMean(AbstractRisk):
+    """The power mean ``(mean(c ** p)) ** (1 / p)`` of non-negative costs: the mean at ``p = 1``,
+    tending to the largest cost as ``p`` grows, smooth in every cost (unlike :class:`WorstCase`
+    or :class:`CVaR`), so every member keeps a gradient while the worst ones weigh most. For
+    costs that are ratios to a reference (e.g. each envelope run's error over the starting
+    schedule's), ``p`` of 3-5 makes an optimiser improve the runs it helps least instead of
+    trading them for large gains elsewhere. Costs must be >= 0 (a negative one is an error in
+    the cost, and makes the result NaN)."""
+
+    p: float = eqx.field(static=True, default=4.0)
+
+    def __check_init__(self):
+        if not (self.p >= 1.0):
+            raise ValueError(f"PowerMean: p must be >= 1 (1 is the mean), got {self.p}.")
+
+    def __call__(self, costs):
+        c = jnp.asarray(costs)
+        # scaled by the largest cost: no overflow for large p; the largest's own derivative flows
+        m = jnp.max(jax.lax.stop_gradient(c))
+        m = jnp.where(m > 0, m, 1.0)
+        return m * jnp.mean((c / m) ** self.p) ** (1.0 / self.p)
 
 
 class WorstCase(AbstractRisk):
