@@ -86,13 +86,14 @@ def test_power_mean_between_mean_and_worst_with_its_gradient():
     np.testing.assert_allclose(float(pm(c)), ref, rtol=1e-14)
     # d/dc_i (mean c^p)^(1/p) = c_i^(p-1) PM^(1-p) / n (the stop-gradient scaling changes nothing)
     g = np.asarray(jax.grad(pm)(c))
-    np.testing.assert_allclose(g, np.asarray(c) ** 3 * ref ** -3 / n, rtol=1e-12)
+    np.testing.assert_allclose(g, np.asarray(c) ** 3 * ref**-3 / n, rtol=1e-12)
     np.testing.assert_allclose(float(tu.PowerMean(1.0)(c)), float(jnp.mean(c)), rtol=1e-14)
     assert float(jnp.mean(c)) < float(pm(c)) < float(jnp.max(c))
     np.testing.assert_allclose(float(tu.PowerMean(200.0)(c)), float(jnp.max(c)), rtol=0.01)
     # large costs and exponents do not overflow
-    np.testing.assert_allclose(float(tu.PowerMean(50.0)(1e20 * c)), 1e20 * float(
-        tu.PowerMean(50.0)(c)), rtol=1e-12)
+    np.testing.assert_allclose(
+        float(tu.PowerMean(50.0)(1e20 * c)), 1e20 * float(tu.PowerMean(50.0)(c)), rtol=1e-12
+    )
     with pytest.raises(ValueError, match="p must be >= 1"):
         tu.PowerMean(0.5)
 

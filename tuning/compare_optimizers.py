@@ -476,9 +476,7 @@ class SimSetup:
             self.veh, jax.random.fold_in(jax.random.key(seed), 1), self.args.ensemble
         )
         scales = tu.run_scales(c, self.train_runs, train)
-        obj = tu.envelope_objective(
-            self.train_runs, train, scales=scales, over_runs=self.over_runs
-        )
+        obj = tu.envelope_objective(self.train_runs, train, scales=scales, over_runs=self.over_runs)
         return tu.Problem(space, c, obj), train
 
     def validated(self, size):
