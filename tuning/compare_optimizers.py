@@ -369,9 +369,16 @@ def main(argv=None):
         help="simulation: seconds of the climb in the training runs",
     )
     p.add_argument(
+        "--fixed-anti-windup",
+        dest="tune_anti_windup",
+        action="store_false",
+        help="simulation: keep the anti-windup rate at 1/s in the 30-weight case (30 parameters "
+        "instead of 31, as tuning/tune_schedule.py --fixed-anti-windup)",
+    )
+    p.add_argument(
         "--worst-run-power",
         type=float,
-        default=1.0,
+        default=4.0,
         help="simulation: the power mean's exponent over the runs (hj.tuning.PowerMean), in "
         "training and validation; 1 is the mean",
     )
@@ -429,7 +436,7 @@ def main(argv=None):
 
 # --------------------------------------------------------------------- the simulation objective
 #: budgets (evaluation equivalents) of the simulation comparison, by problem size
-SIM_BUDGET = {4: 300, 30: 1000}
+SIM_BUDGET = {4: 400, 30: 2400}
 SIM_METHODS = ("adam", "cma-es", "random", "adam-warm", "cma-es-warm", "random-warm")
 SIM_LABELS = {
     "adam": "Adam",
@@ -444,8 +451,9 @@ FRACTIONS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
 
 
 class SimSetup:
-    """The simulation comparison: the envelope schedule (``hj.tuning.default_schedule``, its
-    anti-windup rate fixed at 1/s) at 1 design point (4 weights) or 6 (30 weights); training on
+    """The simulation comparison: the envelope schedule (``hj.tuning.default_schedule``) at 1
+    design point (4 weights, anti-windup rate fixed at 1/s) or 6 (30 weights and the anti-windup
+    rate, as ``tuning/tune_schedule.py`` tunes it; ``--fixed-anti-windup``: 30); training on
     the envelope runs (the climb's first ``--train-climb`` s) over ``--ensemble`` vehicles per
     seed; validation on the full runs, hard saturation, ``--held-out`` vehicles, as the same
     objective with each run normalised by the starting schedule's hard-saturation error there."""
@@ -466,7 +474,8 @@ class SimSetup:
             if size not in pts:
                 raise SystemExit(f"--objective simulation: sizes 4 and 30, not {size}.")
             c = tu.default_schedule(self.veh, points=pts[size])
-            space = tu.scheduled_lqi_space(c, states=() if size == 4 else ("V",))
+            aw = (-2.0, 2.0) if size == 30 and self.args.tune_anti_windup else None
+            space = tu.scheduled_lqi_space(c, states=() if size == 4 else ("V",), anti_windup=aw)
             self._ctrl[size] = (c, space)
         return self._ctrl[size]
 

@@ -1,16 +1,16 @@
 """Tune the envelope gain schedule end to end: a cheap linear warm start, then gradients through the
 nonlinear runs it must fly, then validation on held-out vehicles with hard saturation.
 
-    python3 tuning/tune_schedule.py                    # 30 parameters
+    python3 tuning/tune_schedule.py                    # 31 parameters
     python3 tuning/tune_schedule.py --small            # a quick look (minutes)
     python3 tuning/tune_schedule.py --warm-start       # stage 1 first: the linear objective
 
 The schedule: an LQI designed on the exact linearization at six (Mach, q-bar) design points of
 Parker et al. 2007's climb envelope (Mach 8, 9, 10 at 1000 and 2000 psf), interpolated by a
-normalised Gaussian radial basis, with back-calculation anti-windup (1/s) on its error integrators
-(``hj.tuning.default_schedule``). Its parameters: per design point the log10 multipliers of the
-Bryson weights of the two error integrals, the two commands and the speed (30); with
-``--tune-anti-windup`` also the log10 of the anti-windup rate (31).
+normalised Gaussian radial basis, with back-calculation anti-windup (starting at 1/s) on its error
+integrators (``hj.tuning.default_schedule``). Its parameters: per design point the log10
+multipliers of the Bryson weights of the two error integrals, the two commands and the speed (30),
+and the log10 of the anti-windup rate (31; ``--fixed-anti-windup`` keeps it at 1/s).
 
 Stage 1 (``--warm-start``, off by default: on this objective its optimum flies worse than the
 Bryson weights): L-BFGS on the closed-form linear envelope objective with the actuator limits
@@ -19,7 +19,8 @@ Adam through the simulations of the envelope runs (``hj.tuning.envelope_runs``: 
 flight-path and 100 ft/s speed steps at Mach 8, 9 and 10) on a training ensemble of vehicles (+-5 %
 on mass, inertia and the main aerodynamic coefficients), smooth saturation, a penalty on commands
 beyond the operating limits, the departure barrier, and each run's error normalised by the starting
-schedule's (``hj.tuning.envelope_objective``). Reverse-mode gradients with checkpoints sized to the
+schedule's (``hj.tuning.envelope_objective``), the runs' costs aggregated by their power mean of
+exponent ``--worst-run-power`` (4: the runs the schedule helps least weigh most). Reverse-mode gradients with checkpoints sized to the
 runs. The climb is trained on its first ``--train-climb`` seconds. The training ensemble is the one
 of seed 0 of ``tuning/compare_optimizers.py --objective simulation`` (``--seed``), so the script
 shares its compiled programs (persistent compilation cache) and its objective.
@@ -51,9 +52,10 @@ def parse_args(argv=None):
     pos = lambda typ: lambda s: _positive(s, typ)
     p.add_argument("--steps", type=pos(int), default=150, help="Adam steps through the simulations")
     p.add_argument(
-        "--tune-anti-windup",
-        action="store_true",
-        help="tune the anti-windup rate too (31 parameters instead of 30)",
+        "--fixed-anti-windup",
+        dest="tune_anti_windup",
+        action="store_false",
+        help="keep the anti-windup rate at 1/s (30 parameters instead of 31)",
     )
     p.add_argument("--lr", type=pos(float), default=0.05, help="Adam learning rate (log10 units)")
     p.add_argument("--warm-start", action="store_true", help="stage 1 first: the linear warm start")
@@ -68,7 +70,7 @@ def parse_args(argv=None):
     p.add_argument(
         "--worst-run-power",
         type=pos(float),
-        default=1.0,
+        default=4.0,
         help="the runs' costs (each a ratio to the start's) are aggregated by their power mean "
         "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more",
     )
