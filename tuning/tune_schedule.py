@@ -43,9 +43,21 @@ import os
 import sys
 import time
 
+#: the names of ``hj.tuning.envelope_runs`` (listed here so that --help does not import JAX)
+RUN_NAMES = (
+    "climb",
+    "gamma M8 q1800",
+    "gamma M9 q1500",
+    "gamma M10 q1300",
+    "V M8 q1800",
+    "V M9 q1500",
+    "V M10 q1300",
+)
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(
+        prog="tune_schedule.py",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -74,12 +86,24 @@ def parse_args(argv=None):
         help="the runs' costs (each a ratio to the start's) are aggregated by their power mean "
         "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more",
     )
+    p.add_argument(
+        "--runs",
+        type=lambda t: tuple(x.strip() for x in t.split(",") if x.strip()),
+        default=None,
+        help="tune and validate only these envelope runs (comma-separated names: "
+        + ", ".join(repr(n) for n in RUN_NAMES)
+        + "); default all",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the training ensemble")
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
     p.add_argument("--out", default="out/tune_schedule", help="output folder")
     args = p.parse_args(argv)
     if args.linear_steps < 0:
         p.error(f"--linear-steps must be >= 0, got {args.linear_steps}")
+    if args.runs is not None:
+        bad = [n for n in args.runs if n not in RUN_NAMES]
+        if bad or not args.runs:
+            p.error(f"--runs: unknown {bad}; choose from {', '.join(RUN_NAMES)}")
     return args
 
 
@@ -124,6 +148,11 @@ def main(argv=None):
     else:
         runs = tu.envelope_runs(veh)
         train_runs = tu.envelope_runs(veh, climb_duration=args.train_climb)
+        if tuple(runs) != RUN_NAMES:
+            raise RuntimeError(f"tune_schedule.RUN_NAMES is out of date: the runs are {list(runs)}")
+        if args.runs is not None:
+            runs = {n: runs[n] for n in args.runs}
+            train_runs = {n: train_runs[n] for n in args.runs}
 
     bryson = tu.default_schedule(veh, anti_windup=None)
     start = tu.default_schedule(veh)
