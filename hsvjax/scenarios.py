@@ -30,8 +30,18 @@ from .references import AltitudeProfile, ClimbProfile, ConstantMachGamma, Prefil
 
 
 class Scenario(eqx.Module):
-    """A closed-loop simulation set-up (see the module docstring). ``limits`` is a tuple of
-    ``(vehicle field, value)`` pairs applied to the plant (e.g. ``("de_max", rad(20))``).
+    """A closed-loop simulation set-up (see the module docstring).
+
+    How the scenario changes the vehicle it flies (:meth:`apply_limits`), so that what a user
+    perturbs on the vehicle stays perturbed:
+
+    * ``limits``: ``(field, value)`` pairs of actuator limits (:data:`LIMIT_FIELDS`, e.g.
+      ``("de_max", rad(20))``), set on the plant: they are the scenario's;
+    * ``plant_factors``: ``(field, factor)`` pairs that multiply the flown vehicle's own values
+      (an uncertainty case: ``("CM_alpha", 1.1)``), so they compose with the user's changes;
+    * ``canard_gang``: the gang gain ``k_ec`` the scenario gives a vehicle whose canard is not
+      ganged (``k_ec == 0``); a vehicle with its own gang gain keeps it.
+
     ``plant_schedule`` (optional) makes the plant time-varying, ``(t, veh) -> veh``;
     ``disturbance`` (optional) adds ``(t, x) -> State`` to the plant's state derivative."""
 
@@ -41,6 +51,8 @@ class Scenario(eqx.Module):
     reference: eqx.Module
     duration: float = eqx.field(static=True)
     limits: tuple = eqx.field(static=True, default=())
+    plant_factors: tuple = eqx.field(static=True, default=())
+    canard_gang: float | None = eqx.field(static=True, default=None)
     actuators: bool = eqx.field(static=True, default=True)
     canard_input: bool = eqx.field(static=True, default=False)
     max_step: float = eqx.field(static=True, default=0.1)
@@ -51,20 +63,35 @@ class Scenario(eqx.Module):
 
     def __check_init__(self):
         _check_scenario(self)
+        _check_plant_changes(self)
 
     def apply_limits(self, veh: Vehicle) -> Vehicle:
-        """The vehicle with this scenario's input limits."""
-        if not self.limits:
-            return veh
-        names = [k for k, _ in self.limits]
-        return eqx.tree_at(
-            lambda v: tuple(getattr(v, k) for k in names),
-            veh,
-            tuple(
-                jnp.broadcast_to(jnp.asarray(val, dtype=float), jnp.shape(getattr(veh, k)))
-                for k, val in self.limits
-            ),
-        )
+        """The plant this scenario flies: ``veh`` with the scenario's actuator ``limits``, its
+        ``canard_gang`` where ``veh``'s canard is not ganged, then its ``plant_factors``
+        multiplying ``veh``'s values (class notes). Works on batched vehicles too."""
+        if self.limits:
+            names = [k for k, _ in self.limits]
+            veh = eqx.tree_at(
+                lambda v: tuple(getattr(v, k) for k in names),
+                veh,
+                tuple(
+                    jnp.broadcast_to(jnp.asarray(val, dtype=float), jnp.shape(getattr(veh, k)))
+                    for k, val in self.limits
+                ),
+            )
+        if self.canard_gang is not None:
+            k = jnp.asarray(veh.k_ec)
+            veh = eqx.tree_at(
+                lambda v: v.k_ec, veh, jnp.where(k == 0.0, float(self.canard_gang), k)
+            )
+        if self.plant_factors:
+            names = [k for k, _ in self.plant_factors]
+            veh = eqx.tree_at(
+                lambda v: tuple(getattr(v, k) for k in names),
+                veh,
+                tuple(getattr(veh, k) * float(f) for k, f in self.plant_factors),
+            )
+        return veh
 
     def with_duration(self, duration: float, n_save: int | None = None) -> Scenario:
         """The same scenario over another duration (s, finite and > 0) with ``n_save`` samples
@@ -87,6 +114,33 @@ def _check_real(name, value):
 def _check_int(name, value):
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"Scenario: {name} must be an integer, got {value!r}.")
+
+
+#: the vehicle fields a scenario's ``limits`` may set: the actuators' limits
+LIMIT_FIELDS = ("Phi_min", "Phi_max", "de_min", "de_max", "dc_min", "dc_max")
+
+
+def _check_plant_changes(sc):
+    bad = [k for k, _ in sc.limits if k not in LIMIT_FIELDS]
+    if bad:
+        raise ValueError(
+            f"Scenario {sc.name!r}: limits sets {bad}, which are not actuator limits "
+            f"({', '.join(LIMIT_FIELDS)}); perturb the plant with plant_factors=((field, factor), "
+            "...) (they multiply the flown vehicle's values) or canard_gang=, so that a vehicle "
+            "the user perturbs is not overwritten."
+        )
+    fields = {f.name for f in dataclasses.fields(Vehicle)}
+    for k, f in sc.plant_factors:
+        if k not in fields:
+            raise ValueError(
+                f"Scenario {sc.name!r}: plant_factors names {k!r}, not a Vehicle field."
+            )
+        if not (isinstance(f, (int, float, np.number)) and math.isfinite(f)):
+            raise ValueError(
+                f"Scenario {sc.name!r}: the plant factor of {k!r} must be a finite number, got {f!r}."
+            )
+    if sc.canard_gang is not None and not math.isfinite(sc.canard_gang):
+        raise ValueError(f"Scenario {sc.name!r}: canard_gang must be finite, got {sc.canard_gang}.")
 
 
 def _check_scenario(sc):
@@ -197,45 +251,47 @@ def _altitude_profile_base(veh):
     return presets.three_mode() if veh is None else veh
 
 
-def _scaled(base: Vehicle, factors) -> tuple:
-    """``(field, value)`` plant overrides for a scenario's ``limits``: each ``(field, scale)`` of
-    ``factors`` applied to ``base``'s value (the controller keeps the nominal design vehicle)."""
-    return tuple((f, float(getattr(base, f)) * float(k)) for f, k in factors)
-
-
 def altitude_profile(
     veh: Vehicle | None = None,
     *,
     duration: float = 1200.0,
     n_save: int = 1201,
     aero: float = 0.0,
+    gang_error: float = 0.0,
     V_step: float = 0.0,
     t_V_step: float = 0.0,
 ) -> Scenario:
     """Sun et al.'s altitude manoeuvre (:class:`hsvjax.references.AltitudeProfile`: +5000 ft
     from 100 s to 550 s, back down from 650 s to 1100 s) at Mach 8, 85,000 ft (V0 = 7846.4 ft/s),
-    speed held; 1200 s. Plant ``three_mode`` with the canard ganged at ``k_ec = -C_L^de / C_L^dc``,
-    limits Φ in [0.1, 1.2], δe within ±0.2618 rad, actuators on.
+    speed held; 1200 s. Plant ``three_mode`` with the canard ganged at ``k_ec = -C_L^de / C_L^dc``
+    (of ``veh``; a flown vehicle with its own gang gain keeps it), limits Φ in [0.1, 1.2], δe
+    within ±0.2618 rad, actuators on.
 
     ``aero``: relative offset of every aerodynamic coefficient in :data:`AERO_FIELDS` on the plant
     (0.1 and 0.2 are the paper's two uncertainty cases, registered as ``altitude_profile_aero10`` /
     ``_aero20``; the controller keeps the nominal design vehicle, :func:`altitude_profile_vehicle`).
+    ``gang_error``: relative error of the plant's gang gain, ``k_ec = k_ec0 (1 + gang_error)``
+    (the paper's Δk_ec; registered ``altitude_profile_gang10`` and ``_gang20``). Both multiply the
+    flown vehicle's values (:class:`Scenario`), so they compose with a user's own perturbations.
     ``V_step``: a speed-command step (ft/s) just after ``t_V_step`` (a scenario option; the paper's
     printed "2500 ft/s" does not fit this vehicle). The commands pass through the controller's
     prefilter."""
     base = _altitude_profile_base(veh)
-    k_ec = -float(base.CL_de) / float(base.CL_dc)
     limits = (
-        ("k_ec", k_ec),
         ("Phi_min", 0.1),
         ("Phi_max", 1.2),
         ("de_min", -0.2618),
         ("de_max", 0.2618),
     )
-    if aero:
-        limits = limits + _scaled(base, [(f, 1.0 + float(aero)) for f in AERO_FIELDS])
+    factors = tuple((f, 1.0 + float(aero)) for f in AERO_FIELDS) if aero else ()
+    if gang_error:
+        factors = factors + (("k_ec", 1.0 + float(gang_error)),)
     ref = AltitudeProfile(h0=85_000.0, dh=5000.0, V0=7846.4, V_step=V_step, t_V_step=t_V_step)
-    name = "altitude_profile" if not aero else f"altitude_profile_aero{round(100 * aero):d}"
+    name = "altitude_profile"
+    if aero:
+        name += f"_aero{round(100 * aero):d}"
+    if gang_error:
+        name += f"_gang{round(100 * gang_error):d}"
     return Scenario(
         name=name,
         preset="three_mode",
@@ -243,6 +299,8 @@ def altitude_profile(
         reference=ref,
         duration=float(duration),
         limits=limits,
+        plant_factors=factors,
+        canard_gang=-float(base.CL_de) / float(base.CL_dc),
         n_save=n_save,
         max_step=0.05,
     )
@@ -310,9 +368,7 @@ def climb_output_feedback(
     nominal design vehicle); ``climb_output_feedback_uncertain`` uses
     :data:`CLIMB_OUTPUT_FEEDBACK_CORNER`, and :func:`climb_output_feedback_uncertainty` is the box as an
     ``hj.uncertainty.Model`` for Monte Carlo runs."""
-    base = presets.three_mode() if veh is None else veh
     limits = (("de_min", rad(-20.0)), ("de_max", rad(20.0)), ("Phi_min", 0.05), ("Phi_max", 1.5))
-    limits = limits + _scaled(base, factors)
     ref = PrefilteredSteps(h0=85_000.0, V0=7702.0808)
     name = "climb_output_feedback_uncertain" if factors else "climb_output_feedback"
     return Scenario(
@@ -322,6 +378,7 @@ def climb_output_feedback(
         reference=ref,
         duration=float(duration),
         limits=limits,
+        plant_factors=tuple((f, float(k)) for f, k in factors),
         n_save=n_save,
         max_step=0.05,
     )
@@ -349,6 +406,8 @@ _REGISTRY = {
     "altitude_profile": altitude_profile,
     "altitude_profile_aero10": lambda veh=None, **kw: altitude_profile(veh, aero=0.1, **kw),
     "altitude_profile_aero20": lambda veh=None, **kw: altitude_profile(veh, aero=0.2, **kw),
+    "altitude_profile_gang10": lambda veh=None, **kw: altitude_profile(veh, gang_error=0.1, **kw),
+    "altitude_profile_gang20": lambda veh=None, **kw: altitude_profile(veh, gang_error=0.2, **kw),
     "thermal_tracking": thermal_tracking,
     "climb_output_feedback": climb_output_feedback,
     "climb_output_feedback_uncertain": lambda veh=None, **kw: climb_output_feedback(

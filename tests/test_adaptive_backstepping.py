@@ -79,6 +79,49 @@ def test_scenario_data(design, three):
             np.testing.assert_allclose(getattr(plant, f), (1 + p) * getattr(three, f), rtol=1e-14)
         np.testing.assert_allclose(plant.CL_de, three.CL_de)
         np.testing.assert_allclose(plant.k_ec, design.k_ec)
+    for name, p in (("altitude_profile_gang10", 0.1), ("altitude_profile_gang20", 0.2)):
+        plant = hj.scenarios.get(name).apply_limits(three)
+        np.testing.assert_allclose(plant.k_ec, (1 + p) * design.k_ec, rtol=1e-14)
+        np.testing.assert_allclose(plant.CM_alpha, three.CM_alpha)
+
+
+def test_scenario_keeps_what_the_user_perturbed(design, three):
+    """Issue 33: the scenario no longer writes nominal values over the vehicle it flies. A vehicle
+    with its own gang gain keeps it; the uncertainty cases multiply the flown vehicle's values; an
+    already ganged vehicle (the design vehicle) is not ganged twice."""
+    sc = hj.scenarios.get("altitude_profile")
+    k1 = 1.2 * design.k_ec
+    mine = eqx.tree_at(lambda v: (v.k_ec, v.CM_alpha), three, (k1, 1.1 * three.CM_alpha))
+    plant = sc.apply_limits(mine)
+    np.testing.assert_allclose(plant.k_ec, k1, rtol=1e-14)
+    np.testing.assert_allclose(plant.CM_alpha, 1.1 * three.CM_alpha, rtol=1e-14)
+    np.testing.assert_allclose(sc.apply_limits(design).k_ec, design.k_ec, rtol=1e-14)
+    aero = hj.scenarios.get("altitude_profile_aero10").apply_limits(mine)
+    np.testing.assert_allclose(aero.CM_alpha, 1.1 * 1.1 * three.CM_alpha, rtol=1e-14)
+    np.testing.assert_allclose(aero.k_ec, k1, rtol=1e-14)
+    gang = hj.scenarios.get("altitude_profile_gang10").apply_limits(mine)
+    np.testing.assert_allclose(gang.k_ec, 1.1 * k1, rtol=1e-14)
+    # batched vehicles: each keeps its own
+    ks = jnp.array([0.0, k1])
+    both = jax.vmap(lambda k: eqx.tree_at(lambda v: v.k_ec, three, k))(ks)
+    np.testing.assert_allclose(sc.apply_limits(both).k_ec, [design.k_ec, k1], rtol=1e-14)
+    # plant changes that are not actuator limits are refused in limits=
+    with pytest.raises(ValueError, match="not actuator limits.*plant_factors"):
+        dataclasses.replace(sc, limits=sc.limits + (("k_ec", 0.5),))
+    with pytest.raises(ValueError, match="not a Vehicle field"):
+        dataclasses.replace(sc, plant_factors=(("CM_alfa", 1.1),))
+
+
+def test_a_perturbed_gang_gain_changes_the_run(ctrl, design, three):
+    """The effect reaches the closed loop: the same controller on a plant whose gang gain is 20 %
+    off flies another trajectory (the design model's cancellation of the elevator lift is lost)."""
+    sc = hj.scenarios.altitude_profile(three, duration=3.0, n_save=31)
+    mine = eqx.tree_at(lambda v: v.k_ec, design, 1.2 * design.k_ec)
+    a = hj.simulate(design, ctrl, sc, max_steps=4000)
+    b = hj.simulate(mine, ctrl, sc, max_steps=4000)
+    assert bool(a.ok) and bool(b.ok)
+    dq = np.max(np.abs(np.asarray(a.x.Q) - np.asarray(b.x.Q)))
+    assert dq > 1e-6, dq
 
 
 def test_profile_eq74():
