@@ -221,6 +221,7 @@ def sweep(
     bad = [v for v in traj if v not in _VARS]
     if bad:
         raise ValueError(f"sweep: unknown trajectory variables {bad}; choose from {VARIABLES}.")
+    model.check(veh)  # an input past the end of the vehicle's arrays: refused before any work
     batch_size = int(batch_size or min(chunk_size, 256))
     opts = dict(
         batch_size=batch_size,

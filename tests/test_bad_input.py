@@ -620,7 +620,7 @@ def test_scenario_built_with_a_bad_step_or_mach_range_is_refused(nominal_conditi
             dataclasses.replace(base, **kw)
 
 
-def test_uncertain_entry_past_the_end_of_its_array_is_refused(parker, three):
+def test_uncertain_entry_past_the_end_of_its_array_is_refused(parker, three, climb, tmp_path):
     U = hj.uncertainty
     with pytest.raises(ValueError, match=r"'beta\[9\]' is past the end of 'beta'.*entries 0 to 7"):
         U.Param("b", U.Normal(1.0, 0.1), ("beta[9]",))
@@ -639,6 +639,13 @@ def test_uncertain_entry_past_the_end_of_its_array_is_refused(parker, three):
     ):
         with pytest.raises(ValueError, match=past):
             build()
+    # hj.sweep refuses it up front, before it creates the folder
+    folder = tmp_path / "sweep"
+    with pytest.raises(ValueError, match=past):
+        hj.sweep(
+            parker, _Gain(k=jnp.zeros(2)), climb, model, n=2, key=jax.random.key(0), path=folder
+        )
+    assert not folder.exists()
     corr = U.CorrelatedNormal(["a", "b"], ["m", "zeta[2]"], [0.1, 0.1], np.eye(2))
     with pytest.raises(ValueError, match=r"'zeta\[2\]' is past the end"):
         U.Model([corr]).check(parker)
