@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from hsvjax import thermoelastic
 from hsvjax import uncertainty as U
 
 
@@ -82,14 +83,25 @@ def test_derived_mappings(three):
     np.testing.assert_allclose(
         st.vehicle(three, jnp.array([2000.0])).omega, [23.0, 49.9, 98.9], rtol=1e-12
     )
-    np.testing.assert_allclose(
-        st.vehicle(three, jnp.array([550.0])).omega,  # mean 350 F
-        [0.5 * (24.7 + 24.3), 0.5 * (53.5 + 52.6), 0.5 * (106.2 + 104.4)],
-        rtol=1e-12,
+    # between the columns: the one interpolation of the table (hsvjax.thermoelastic's monotone
+    # cubic), against SciPy's PCHIP on Wilcox et al.'s numbers
+    from scipy.interpolate import PchipInterpolator
+
+    table = np.array(
+        [
+            [24.7, 24.3, 23.9, 23.0, 23.0],
+            [53.5, 52.6, 51.8, 50.9, 49.9],
+            [106.2, 104.4, 102.7, 101.0, 98.9],
+        ]
     )
-    # differentiable: d omega_1 / dT between 400 and 500 F mean = (23.9 - 24.3) / 100
+    ref = PchipInterpolator([300.0, 400.0, 500.0, 600.0, 700.0], table, axis=1)
+    np.testing.assert_allclose(
+        st.vehicle(three, jnp.array([550.0])).omega, ref(350.0), rtol=1e-12
+    )  # nose 550 F: mean 350 F
+    np.testing.assert_allclose(U.mode_frequencies(350.0), thermoelastic.mode_frequencies(350.0))
+    # differentiable: d omega_1 / dT (nose 650 F, mean 450 F), scaled by omega_1 / table(500 F) = 1
     g = jax.grad(lambda T: st.vehicle(three, jnp.array([T])).omega[0])(650.0)
-    np.testing.assert_allclose(g, -0.4 / 100, rtol=1e-12)
+    np.testing.assert_allclose(g, ref.derivative()(450.0)[0], rtol=1e-10)
 
 
 def test_correlated_group(key, three):

@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._vehicle import Vehicle
+from ..thermoelastic import REFERENCE_TEMPERATURE, TABLE_FREQUENCIES, TABLE_TEMPERATURES
+from ..thermoelastic import mode_frequencies as _thermal_mode_frequencies
 from .distributions import Distribution, Normal, Uniform
 from .models import Derived, Model, _update, normal, uniform
 
@@ -48,29 +50,16 @@ def fuel_mass_map(veh: Vehicle, fraction, base: Vehicle) -> Vehicle:
     return eqx.tree_at(lambda v: (v.m, v.Iyy), veh, (veh.m * s, veh.Iyy * s))
 
 
-# Wilcox et al. 2010, Table 1: mode frequencies (rad/s) for linear nose-to-tail temperature profiles
-# 900/500, 800/400, 700/300, 600/200, 500/100 degF, i.e. mean temperatures 700 ... 300 degF.
-THERMAL_MEAN_T = np.array([300.0, 400.0, 500.0, 600.0, 700.0])
-THERMAL_OMEGA = np.array(
-    [
-        [24.7, 24.3, 23.9, 23.0, 23.0],
-        [53.5, 52.6, 51.8, 50.9, 49.9],
-        [106.2, 104.4, 102.7, 101.0, 98.9],
-    ]
-)
-THERMAL_REFERENCE_MEAN_T = 500.0  # the 700/300 degF profile the presets' omega are given at
+# Wilcox et al. 2010, Table 1 (one copy: hsvjax.thermoelastic's), as arrays, mean temperatures
+# 300 ... 700 degF (linear nose-to-tail profiles 500/100 ... 900/500 degF), one row per mode.
+THERMAL_MEAN_T = np.asarray(TABLE_TEMPERATURES)
+THERMAL_OMEGA = np.asarray(TABLE_FREQUENCIES)
+THERMAL_REFERENCE_MEAN_T = REFERENCE_TEMPERATURE  # the 700/300 degF profile of the presets' omega
 NOSE_TO_TAIL_DROP = 400.0  # degF, every profile of the table
 
-
-def mode_frequencies(mean_temperature):
-    """Mode frequencies (rad/s, one per tabulated mode) at a profile's mean temperature (°F):
-    piecewise-linear interpolation of Wilcox et al.'s table, clamped at 300 and 700 °F."""
-    return jnp.stack(
-        [
-            jnp.interp(mean_temperature, THERMAL_MEAN_T, THERMAL_OMEGA[i])
-            for i in range(THERMAL_OMEGA.shape[0])
-        ]
-    )
+#: the mode frequencies (rad/s) at a profile's mean temperature: :func:`hsvjax.thermoelastic.mode_frequencies`
+#: (monotone cubic interpolation of Wilcox et al.'s table, clamped at 300 and 700 degF)
+mode_frequencies = _thermal_mode_frequencies
 
 
 def temperature_mode_map(veh: Vehicle, temperature, base: Vehicle) -> Vehicle:
