@@ -247,6 +247,39 @@ def test_bad_inputs(design, three):
         te.BoundedDisturbance(amplitudes=jnp.ones(3))
 
 
+def test_printed_b0_option(design, three):
+    """Issue 33: the paper's printed B0 as an option of the design, in our state order; the law
+    then inverts its (V, alpha, Q) rows; the linearization's B0 stays the default (and its C B0 is
+    those rows of B0, which is what the printed option relies on)."""
+    from hsvjax.controllers import WILCOX2010_B0, printed_b0
+
+    _, _, tp, ctrl, d = design
+    names = d.state_names
+    rows = [names.index(n) for n in ("V", "alpha", "Q")]
+    np.testing.assert_allclose(d.CB0, np.asarray(d.B0)[rows], rtol=1e-14, atol=1e-14)
+    P = printed_b0(names)
+    assert P.shape == (11, 3)
+    # the printed entries, where our state order puts them
+    np.testing.assert_allclose(P[names.index("V")], [-32.69, 5.72, 42.84])
+    np.testing.assert_allclose(P[names.index("Q")], [-9.07, 9.39, 0.0527])
+    np.testing.assert_allclose(P[names.index("eta_dot3")], [-3162.0, 2067.0, -80.0])
+    np.testing.assert_allclose(P[names.index("h")], 0.0)
+    np.testing.assert_allclose(np.sort(P.ravel()), np.sort(WILCOX2010_B0.ravel()))
+    c2, d2 = RISE.design(three, tp, B0="wilcox2010", return_design=True)
+    np.testing.assert_allclose(c2.CB0_inv @ P[rows], np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(d2.B0, P)
+    # the reference model is the linearization's either way
+    np.testing.assert_allclose(c2.Am, ctrl.Am, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(c2.Bm, ctrl.Bm, rtol=1e-13, atol=1e-13)
+    # the thrust-to-pitch entry is where the two differ most (docs/papers.md)
+    ratio = float(d.B0[names.index("Q"), 2]) / float(P[names.index("Q"), 2])
+    assert 10.0 < ratio < 12.0, ratio
+    with pytest.raises(ValueError, match="'wilcox2010' or an array"):
+        RISE.design(three, tp, B0="paper")
+    with pytest.raises(ValueError, match=r"must be \(11, 3\)"):
+        RISE.design(three, tp, B0=np.zeros((3, 3)))
+
+
 # ------------------------------------------------------------------------ S5: jit, vmap, gradients
 SHORT = 0.3
 DT = 2e-3

@@ -40,10 +40,12 @@ from .output_feedback import hou2015_gains as hou2015_gains
 from .output_feedback import stability_conditions as stability_conditions
 from .output_feedback import with_gains as with_gains
 from .rise import RISE as RISE
+from .rise import WILCOX2010_B0 as WILCOX2010_B0
 from .rise import RISEDesign as RISEDesign
 from .rise import RISEGains as RISEGains
 from .rise import RISEState as RISEState
 from .rise import SmoothRISE as SmoothRISE
+from .rise import printed_b0 as printed_b0
 from .scheduled import AbstractInterpolation as AbstractInterpolation
 from .scheduled import AbstractScheduling as AbstractScheduling
 from .scheduled import Bilinear as Bilinear

@@ -59,6 +59,45 @@ from .._linearize import linearize
 from .base import Controller
 from .lqr import BRYSON_INPUT, BRYSON_STATE, bryson_weights, lqi_gains
 
+#: State order of Wilcox et al. 2010's linear model (their eq. 9): V, alpha, Q, h, theta, then each
+#: mode's deflection and rate.
+WILCOX2010_STATES = (
+    "V", "alpha", "Q", "h", "theta", "eta1", "eta_dot1", "eta2", "eta_dot2", "eta3", "eta_dot3"
+)  # fmt: skip
+
+#: Wilcox et al. 2010's printed nominal input matrix ``B0`` (their eq. 50), (11, 3): rows in
+#: :data:`WILCOX2010_STATES`, columns delta_e, delta_c, Phi. Reconstructed from the extracted text,
+#: which prints its transpose as one run of 33 numbers: the zero rows (h, theta and the modal
+#: deflections) fix the row order, and the run "-31625:72" is read as the last entry of the
+#: elevator column, -3162, followed by the first of the canard column, 5.72.
+WILCOX2010_B0 = np.array(
+    [
+        [-32.69, 5.72, 42.84],
+        [-0.017, -0.0111, -0.0016],
+        [-9.07, 9.39, 0.0527],
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [2367.0, 3189.0, 42.13],
+        [0.0, 0.0, 0.0],
+        [-1132.0, 2519.0, 92.12],
+        [0.0, 0.0, 0.0],
+        [-3162.0, 2067.0, -80.0],
+    ]
+)
+
+
+def printed_b0(state_names) -> np.ndarray:
+    """:data:`WILCOX2010_B0` with its rows in the order ``state_names`` (e.g. a linearization's
+    ``state_names``: ``('h', 'V', 'alpha', 'theta', 'Q', 'eta1', ...)``); (n, 3)."""
+    missing = [s for s in WILCOX2010_STATES if s not in state_names]
+    if missing or len(state_names) != len(WILCOX2010_STATES):
+        raise ValueError(
+            f"printed_b0: the printed B0 has the states {WILCOX2010_STATES}; got {tuple(state_names)}."
+        )
+    return WILCOX2010_B0[[WILCOX2010_STATES.index(s) for s in state_names]]
+
+
 #: Input order of the law (the paper's): elevator, canard, fuel equivalence ratio.
 INPUTS = ("delta_e", "delta_c", "Phi")
 #: Output order: velocity (ft/s), angle of attack (rad), pitch rate (rad/s).
@@ -213,7 +252,7 @@ class AbstractRISE(Controller):
         return Inputs(Phi=cmd[2], delta_e=cmd[0], delta_c=cmd[1]), dxc
 
 
-def design(veh, tp, *, Q=None, R=None):
+def design(veh, tp, *, Q=None, R=None, B0=None):
     """Linearize ``veh`` at the trim point ``tp`` (inputs delta_e, delta_c, Phi acting directly,
     outputs V, alpha, Q) and build the reference model (module docstring).
 
@@ -223,6 +262,10 @@ def design(veh, tp, *, Q=None, R=None):
         Q: LQR state weights of the reference model over the states without h (vector or matrix);
             default Bryson (:data:`hsvjax.controllers.lqr.BRYSON_STATE`).
         R: LQR input weights over (delta_e, delta_c, Phi); default Bryson.
+        B0: the nominal input matrix of the control law's ``(C B0)^-1``: None (default) the
+            linearization's; ``"wilcox2010"`` the paper's printed one (:data:`WILCOX2010_B0`); or
+            an (11, 3) array in the linearization's state order. The reference model always uses
+            the linearization's.
 
     Returns ``(arrays, RISEDesign)``: the controller's array fields as a dict and the design data.
     Raises ``ValueError`` when the trim has no independent canard.
@@ -232,7 +275,22 @@ def design(veh, tp, *, Q=None, R=None):
             "RISE needs the canard as an independent input: trim with "
             "hj.trim(veh, condition, delta_c=0.0)."
         )
-    return _design(veh, tp, Q, R)
+    arrays, d = _design(veh, tp, Q, R)
+    if B0 is None:
+        return arrays, d
+    if isinstance(B0, str):
+        if B0 != "wilcox2010":
+            raise ValueError(f"RISE design: B0 must be None, 'wilcox2010' or an array; got {B0!r}.")
+        B0 = printed_b0(d.state_names)
+    B0 = jnp.asarray(B0, dtype=float)
+    if B0.shape != d.B0.shape:
+        raise ValueError(
+            f"RISE design: B0 must be {d.B0.shape} (states {d.state_names} x inputs {INPUTS}); "
+            f"got {B0.shape}."
+        )
+    CB0 = B0[np.array([d.state_names.index(s) for s in OUTPUTS])]  # C selects V, alpha, Q
+    arrays = dict(arrays, CB0_inv=jnp.linalg.inv(CB0))
+    return arrays, eqx.tree_at(lambda x: (x.B0, x.CB0), d, (B0, CB0))
 
 
 @eqx.filter_jit
@@ -336,11 +394,13 @@ class RISE(AbstractRISE):
         tau: float = 0.01,
         Q=None,
         R=None,
+        B0=None,
         return_design: bool = False,
     ):
-        """The controller for ``veh`` at the trim point ``tp`` (see :func:`design`); ``gains``
-        default :meth:`RISEGains.wilcox2010` (Wilcox et al. 2010 eq. 48)."""
-        arrays, d = design(veh, tp, Q=Q, R=R)
+        """The controller for ``veh`` at the trim point ``tp`` (see :func:`design`; ``B0=
+        "wilcox2010"`` puts the paper's printed input matrix in the law); ``gains`` default
+        :meth:`RISEGains.wilcox2010` (Wilcox et al. 2010 eq. 48)."""
+        arrays, d = design(veh, tp, Q=Q, R=R, B0=B0)
         ctrl = cls(
             gains=RISEGains.wilcox2010() if gains is None else gains,
             tau=jnp.asarray(tau, dtype=float),
@@ -397,10 +457,11 @@ class SmoothRISE(AbstractRISE):
         tau: float = 0.01,
         Q=None,
         R=None,
+        B0=None,
         return_design: bool = False,
     ):
         """As :meth:`RISE.design`, with the smoothing width ``eps`` (3,)."""
-        arrays, d = design(veh, tp, Q=Q, R=R)
+        arrays, d = design(veh, tp, Q=Q, R=R, B0=B0)
         ctrl = cls(
             gains=RISEGains.wilcox2010() if gains is None else gains,
             tau=jnp.asarray(tau, dtype=float),
