@@ -707,38 +707,44 @@ def run_simulation_size(setup, size, args, partial=None):
 def simulation_table(results):
     lines = [
         "| parameters | method | best training @10 % / @100 % | validated @20 % | validated @100 % | "
-        "best improved over the last fifth | budget to reach CMA-ES's validated @100 % | wall (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "best improved over the last fifth | budget to reach CMA-ES's validated @100 % | "
+        "budget to reach random search's validated @100 % | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    med = statistics.median
     for r in results:
-        med = statistics.median
         present = [m for m in SIM_METHODS if m in r["runs"][0]["methods"]]
-        ref = (
-            med(run["methods"]["cma-es"]["fractions"]["1.0"]["validated"] for run in r["runs"])
-            if "cma-es" in present
-            else None
-        )
+
+        def final(m):
+            if m not in present:
+                return None
+            return med(run["methods"][m]["fractions"]["1.0"]["validated"] for run in r["runs"])
+
+        refs = (final("cma-es"), final("random"))
         for m in present:
             ms = [run["methods"][m] for run in r["runs"]]
-            need = "—"
-            if ref is not None:
+            need = []
+            for ref in refs:
+                if ref is None:
+                    need.append("—")
+                    continue
                 hits = []
                 for t in ms:
                     ok = [float(f) for f in FRACTIONS if t["fractions"][str(f)]["validated"] <= ref]
                     hits.append(min(ok) if ok else math.inf)
                 h = med(hits)
-                need = "never" if not math.isfinite(h) else f"{100 * h:.0f} %"
+                need.append("never" if not math.isfinite(h) else f"{100 * h:.0f} %")
             gain = [t["last_fifth_gain"] for t in ms if t["last_fifth_gain"] is not None]
             lines.append(
                 f"| {r['n_params']} | {SIM_LABELS[m]} | "
                 f"{med(t['fractions']['0.1']['train'] for t in ms):.4f} / {med(t['fractions']['1.0']['train'] for t in ms):.4f} | "
                 f"{med(t['fractions']['0.2']['validated'] for t in ms):.4f} | "
                 f"{med(t['fractions']['1.0']['validated'] for t in ms):.4f} | "
-                f"{100 * med(gain):.1f} % | {need} | {med(t['wall'] for t in ms):.0f} |"
+                f"{100 * med(gain):.1f} % | {need[0]} | {need[1]} | {med(t['wall'] for t in ms):.0f} |"
             )
         lines.append(
             f"| {r['n_params']} | start (Bryson weights, anti-windup 1/s) | "
-            f"{med(run['initial'] for run in r['runs']):.4f} | | {r['initial_validated']:.4f} | | | |"
+            f"{med(run['initial'] for run in r['runs']):.4f} | | {r['initial_validated']:.4f} | | | | |"
         )
     return "\n".join(lines)
 
