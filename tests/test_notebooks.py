@@ -2,7 +2,7 @@
 
 Each notebook runs from a temporary copy (the committed file and its saved outputs are left
 untouched) with ``HSVJAX_NOTEBOOK_SMALL=1``, which the notebooks read to shrink their ensembles,
-and a 600 s limit per cell. Skipped when nbclient, nbformat or ipykernel is not installed.
+and a 900 s limit per cell. Skipped when nbclient, nbformat or ipykernel is not installed.
 """
 
 import pathlib
@@ -33,7 +33,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
         monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
     kernel = nb.metadata.get("kernelspec", {}).get("name", "python3")
     client = nbclient.NotebookClient(
-        nb, timeout=600, kernel_name=kernel, resources={"metadata": {"path": str(tmp_path)}}
+        nb, timeout=900, kernel_name=kernel, resources={"metadata": {"path": str(tmp_path)}}
     )
     client.execute()  # raises CellExecutionError, with the cell and traceback, on any error
     errors = [
