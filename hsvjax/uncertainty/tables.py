@@ -9,7 +9,7 @@ import numpy as np
 
 from .._vehicle import Vehicle
 from ..thermoelastic import REFERENCE_TEMPERATURE, TABLE_FREQUENCIES, TABLE_TEMPERATURES
-from ..thermoelastic import mode_frequencies as _thermal_mode_frequencies
+from ..thermoelastic import mode_frequencies as mode_frequencies
 from .distributions import Distribution, Normal, Uniform
 from .models import Derived, Model, _update, normal, uniform
 
@@ -56,10 +56,6 @@ THERMAL_MEAN_T = np.asarray(TABLE_TEMPERATURES)
 THERMAL_OMEGA = np.asarray(TABLE_FREQUENCIES)
 THERMAL_REFERENCE_MEAN_T = REFERENCE_TEMPERATURE  # the 700/300 degF profile of the presets' omega
 NOSE_TO_TAIL_DROP = 400.0  # degF, every profile of the table
-
-#: the mode frequencies (rad/s) at a profile's mean temperature: :func:`hsvjax.thermoelastic.mode_frequencies`
-#: (monotone cubic interpolation of Wilcox et al.'s table, clamped at 300 and 700 degF)
-mode_frequencies = _thermal_mode_frequencies
 
 
 def temperature_mode_map(veh: Vehicle, temperature, base: Vehicle) -> Vehicle:
