@@ -30,6 +30,7 @@ from ._vehicle import deg as deg
 from ._vehicle import enable_compilation_cache as enable_compilation_cache
 from ._vehicle import enable_x64 as enable_x64
 from ._vehicle import rad as rad
+from ._vehicle_io import VEHICLE_FORMAT_VERSION as VEHICLE_FORMAT_VERSION
 from ._vehicle_io import describe as describe
 from ._vehicle_io import load_vehicle as load_vehicle
 from ._vehicle_io import save_vehicle as save_vehicle

@@ -75,23 +75,121 @@ class Linearization(eqx.Module):
         )
 
     def to_control(self):
-        """A ``control.StateSpace`` with the same names (needs python-control)."""
+        """A ``control.StateSpace`` with the same names (needs python-control). For a batch
+        (``A`` of shape ``(..., n, n)``, e.g. from ``jax.vmap(hj.linearize)``) a list of them,
+        nested as the batch dimensions are."""
         try:
             import control
         except ImportError as err:  # pragma: no cover - depends on the environment
             raise ImportError("to_control() needs python-control: pip install control") from err
         import numpy as np
 
-        if np.ndim(self.A) != 2:
-            raise ValueError("to_control() converts one linear model; index the batch first.")
-        return control.ss(
-            np.asarray(self.A),
-            np.asarray(self.B),
-            np.asarray(self.C),
-            np.asarray(self.D),
-            states=list(self.state_names),
-            inputs=list(self.input_names),
-            outputs=list(self.output_names),
+        A, B, C, D = (np.asarray(m) for m in (self.A, self.B, self.C, self.D))
+
+        def one(idx):
+            return control.ss(
+                A[idx],
+                B[idx],
+                C[idx],
+                D[idx],
+                states=list(self.state_names),
+                inputs=list(self.input_names),
+                outputs=list(self.output_names),
+            )
+
+        def nest(prefix, shape):
+            if not shape:
+                return one(prefix)
+            return [nest(prefix + (i,), shape[1:]) for i in range(shape[0])]
+
+        return nest((), A.shape[:-2])
+
+    def save(self, path) -> None:
+        """Write ``A``, ``B``, ``C``, ``D``, the trim ``x0``/``u0`` and the state, input and output
+        names to a MATLAB ``.mat`` file (``scipy.io.savemat``; the names as cell arrays of texts)
+        or a numpy ``.npz``, by the file's suffix. :meth:`load` reads either back. A batch is
+        written with its leading dimensions."""
+        import pathlib
+
+        import numpy as np
+
+        path = pathlib.Path(path)
+        data = dict(
+            A=np.asarray(self.A),
+            B=np.asarray(self.B),
+            C=np.asarray(self.C),
+            D=np.asarray(self.D),
+            x0=np.asarray(self.x0),
+            u0=np.asarray(self.u0),
+        )
+        names = dict(
+            state_names=list(self.state_names),
+            input_names=list(self.input_names),
+            output_names=list(self.output_names),
+        )
+        suffix = path.suffix.lower()
+        if suffix == ".mat":
+            import scipy.io
+
+            cells = {k: np.array(v, dtype=object) for k, v in names.items()}
+            scipy.io.savemat(path, {**data, **cells}, do_compression=True)
+        elif suffix == ".npz":
+            np.savez(path, **data, **{k: np.array(v) for k, v in names.items()})
+        else:
+            raise ValueError(
+                f"Linearization.save: {path} must end in .mat (MATLAB) or .npz (numpy)."
+            )
+
+    @classmethod
+    def load(cls, path) -> Linearization:
+        """Read a file written by :meth:`save` (``.mat`` or ``.npz``)."""
+        import pathlib
+
+        import numpy as np
+
+        path = pathlib.Path(path)
+        suffix = path.suffix.lower()
+        if suffix == ".mat":
+            import scipy.io
+
+            raw = scipy.io.loadmat(path)
+            names = {
+                k: tuple(str(np.ravel(x)[0]) if np.size(x) else "" for x in np.ravel(raw[k]))
+                for k in ("state_names", "input_names", "output_names")
+            }
+        elif suffix == ".npz":
+            with np.load(path) as f:
+                raw = {k: f[k] for k in f.files}
+            names = {
+                k: tuple(str(x) for x in raw[k])
+                for k in ("state_names", "input_names", "output_names")
+            }
+        else:
+            raise ValueError(
+                f"Linearization.load: {path} must end in .mat (MATLAB) or .npz (numpy)."
+            )
+        missing = [k for k in ("A", "B", "C", "D", "x0", "u0", "state_names") if k not in raw]
+        if missing:
+            raise ValueError(
+                f"Linearization.load: {path} lacks {missing}; write it with Linearization.save."
+            )
+
+        def arr(k, ndim):
+            a = np.asarray(raw[k], dtype=float)
+            if suffix == ".mat" and ndim == 1:  # savemat stores vectors as 1 x n rows
+                a = a.reshape(a.shape[:-2] + (-1,)) if a.ndim >= 2 else a
+            return jnp.asarray(a)
+
+        return cls(
+            A=arr("A", 2),
+            B=arr("B", 2),
+            C=arr("C", 2),
+            D=arr("D", 2),
+            state_names=names["state_names"],
+            input_names=names["input_names"],
+            output_names=names["output_names"],
+            x0=arr("x0", 1),
+            u0=arr("u0", 1),
         )
 
     def scales(self):

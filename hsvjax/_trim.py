@@ -171,6 +171,32 @@ class TrimPoint(eqx.Module):
             else None,
         )
 
+    def to_control(self, *, inputs=("Phi", "delta_e"), **state_options):
+        """The trim as python-control's ``OperatingPoint``: the state vector in the order of
+        :func:`hsvjax.linearize`'s ``state_names`` (``state_options`` as :meth:`state`: the
+        actuator states to include) and the inputs named by ``inputs`` (``Phi``, ``delta_e``,
+        ``delta_c``). One trim only (index a batch first); needs python-control."""
+        try:
+            import control
+        except ImportError as err:  # pragma: no cover - depends on the environment
+            raise ImportError("to_control() needs python-control: pip install control") from err
+        from jax.flatten_util import ravel_pytree
+
+        if np.ndim(self.x.h) != 0:
+            raise ValueError("TrimPoint.to_control() converts one trim; index the batch first.")
+        bad = [n for n in inputs if n not in ("Phi", "delta_e", "delta_c")]
+        if bad:
+            raise ValueError(
+                f"TrimPoint.to_control: unknown input(s) {bad}; choose from Phi, delta_e, delta_c."
+            )
+        u = {
+            "Phi": self.u.Phi,
+            "delta_e": self.u.delta_e,
+            "delta_c": 0.0 if self.u.delta_c is None else self.u.delta_c,
+        }
+        x = np.asarray(ravel_pytree(self.state(**state_options))[0])
+        return control.OperatingPoint(x, np.array([float(u[n]) for n in inputs]))
+
     def summary(self) -> str:
         """A readable one-vehicle summary (degrees for angles)."""
         x, u = self.x, self.u

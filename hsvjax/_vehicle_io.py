@@ -22,6 +22,7 @@ from ._vehicle import (
 )
 
 __all__ = [
+    "VEHICLE_FORMAT_VERSION",
     "vehicle_from_dict",
     "vehicle_to_dict",
     "load_vehicle",
@@ -32,12 +33,18 @@ __all__ = [
 ]
 
 
+#: the version :func:`save_vehicle` writes as ``format_version``; files without one (written before
+#: it existed, and the shipped presets) are read as version 1
+VEHICLE_FORMAT_VERSION = 1
+
+
 def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
     """Build a Vehicle from a mapping of field name to a number/list or to a table
     ``{value = ..., tag = "P|W|A", source = "..."}``.
 
     The key ``base`` (a preset name) fills in every field the mapping does not give, so a
-    user file may override only the numbers it knows.
+    user file may override only the numbers it knows. ``format_version`` (written by
+    :func:`save_vehicle`) may be absent; a version newer than this hsvjax reads is refused.
 
     Raises ``ValueError`` naming the field for unknown keys, a ``base`` that is not a preset
     name, a text/bool/null/table where numbers belong, numbers beyond float64's range, a table
@@ -51,6 +58,16 @@ def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
             f"{type(data).__name__}."
         )
     data = dict(data)
+    version = data.pop("format_version", VEHICLE_FORMAT_VERSION)  # files before it: version 1
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(
+            f"Vehicle data: format_version must be a positive integer, got {version!r}."
+        )
+    if version > VEHICLE_FORMAT_VERSION:
+        raise ValueError(
+            f"Vehicle data has format_version {version}, but this hsvjax reads up to "
+            f"{VEHICLE_FORMAT_VERSION}; upgrade hsvjax to read it."
+        )
     base_name = data.pop("base", None)
     meta = {k: data.pop(k) for k in ("name", "mode_forces_scale_with_qbar") if k in data}
     entries: dict[str, tuple] = {}
@@ -143,7 +160,11 @@ def vehicle_from_dict(data: dict, *, name: str | None = None) -> Vehicle:
 
 def vehicle_to_dict(veh: Vehicle) -> dict:
     """The inverse of :func:`vehicle_from_dict` (values as plain floats/lists, with tags)."""
-    out: dict = {"name": veh.name, "mode_forces_scale_with_qbar": veh.mode_forces_scale_with_qbar}
+    out: dict = {
+        "format_version": VEHICLE_FORMAT_VERSION,
+        "name": veh.name,
+        "mode_forces_scale_with_qbar": veh.mode_forces_scale_with_qbar,
+    }
     for f in FIELDS:
         v = np.asarray(getattr(veh, f.name))
         if v.ndim > (0 if f.kind == "scalar" else 1):

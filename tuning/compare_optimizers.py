@@ -781,13 +781,29 @@ def simulation_merge(args):
     for path in args.merge:
         with open(path) as f:
             for r in json.load(f):
-                if r["size"] in by_size:
-                    by_size[r["size"]]["runs"].extend(r["runs"])
-                else:
-                    by_size[r["size"]] = r
+                if r["size"] not in by_size:
+                    by_size[r["size"]] = dict(r, runs=[])
+                runs = {run["seed"]: run for run in by_size[r["size"]]["runs"]}
+                for run in r["runs"]:
+                    if run["seed"] in runs:  # the same seed's other methods, run in another process
+                        clash = set(runs[run["seed"]]["methods"]) & set(run["methods"])
+                        if clash:
+                            raise SystemExit(
+                                f"--merge: seed {run['seed']} at {r['size']} parameters has "
+                                f"{sorted(clash)} in more than one file; merge each method once."
+                            )
+                        runs[run["seed"]]["methods"].update(run["methods"])
+                    else:
+                        by_size[r["size"]]["runs"].append(run)
     results = [by_size[k] for k in sorted(by_size)]
     for r in results:
         r["runs"].sort(key=lambda run: run["seed"])
+        methods = [set(run["methods"]) for run in r["runs"]]
+        if any(m != methods[0] for m in methods):
+            raise SystemExit(
+                f"--merge: at {r['size']} parameters the seeds have different methods "
+                f"({[sorted(m) for m in methods]}); run the missing ones before merging."
+            )
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(results, f)

@@ -37,6 +37,12 @@ from .envelope import run_scales as run_scales
 from .envelope import speed_step as speed_step
 from .envelope import validate as validate
 from .envelope import with_run_limits as with_run_limits
+from .families import FAMILY_NAMES as FAMILY_NAMES
+from .families import GAINS_FORMAT as GAINS_FORMAT
+from .families import LoadedGains as LoadedGains
+from .families import controller_family as controller_family
+from .families import load_gains as load_gains
+from .families import save_gains as save_gains
 from .goals import AtLeast as AtLeast
 from .goals import AtMost as AtMost
 from .goals import DiskMarginGoal as DiskMarginGoal

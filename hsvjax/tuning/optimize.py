@@ -125,25 +125,69 @@ class TuningResult:
     gradient: object = None
     initial_gains_cost: float = float("nan")
 
-    def save(self, folder, space: GainSpace | None = None):
+    def save(
+        self,
+        folder,
+        space: GainSpace | None = None,
+        *,
+        family: str | None = None,
+        vehicle=None,
+        scenario=None,
+        key: int | None = None,
+    ):
+        """Write ``gains.json`` and ``history.csv`` into ``folder``.
+
+        With ``family`` (one of :data:`hsvjax.tuning.FAMILY_NAMES`) and ``vehicle`` (the design
+        vehicle), ``gains.json`` is a self-describing gains file (:func:`hsvjax.tuning.save_gains`:
+        family, bounds and free gains of ``space``, ``scenario``, ``key``, the vehicle and the
+        versions) that :func:`hsvjax.tuning.load_gains` rebuilds into the controller. Without
+        them it holds the gains and the run's numbers, plus the bounds and free gains of ``space``
+        when given. Either way it records the method, costs, evaluations, wall time and why the run
+        stopped."""
         os.makedirs(folder, exist_ok=True)
-        with _atomic(os.path.join(folder, "gains.json")) as f:
-            json.dump(
-                dict(
-                    method=self.method,
-                    cost=self.cost,
-                    initial_cost=self.initial_cost,
-                    initial_gains_cost=self.initial_gains_cost,
-                    n_bad_gradients=self.n_bad_gradients,
-                    gains={k: np.asarray(v).tolist() for k, v in self.gains.items()},
-                    n_evals=self.n_evals,
-                    wall_s=self.wall,
-                    stopped=self.stopped,
-                ),
-                f,
-                indent=2,
+        run = dict(
+            method=self.method,
+            cost=_json_number(self.cost),
+            initial_cost=_json_number(self.initial_cost),
+            initial_gains_cost=_json_number(self.initial_gains_cost),
+            n_bad_gradients=self.n_bad_gradients,
+            n_evals=self.n_evals,
+            wall_s=self.wall,
+            stopped=self.stopped,
+        )
+        path = os.path.join(folder, "gains.json")
+        if family is not None:
+            if vehicle is None:
+                raise ValueError(
+                    "TuningResult.save(family=...) also needs vehicle= (the design vehicle), so "
+                    "that load_gains can rebuild the controller."
+                )
+            from .families import save_gains
+
+            save_gains(
+                path,
+                family,
+                self.gains,
+                vehicle,
+                space=space,
+                scenario=scenario,
+                key=key,
+                extra=run,
             )
+        else:
+            data = dict(run, gains={k: np.asarray(v).tolist() for k, v in self.gains.items()})
+            if space is not None:
+                data["bounds"] = {k: list(b) for k, b in space.bounds.items()}
+                data["free"] = list(space.free)
+            with _atomic(path) as f:
+                json.dump(data, f, indent=2)
         self.history.save_csv(os.path.join(folder, "history.csv"))
+
+
+def _json_number(x):
+    """A float for JSON, or None where it is not finite (JSON has no NaN)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _progress(total, desc, enabled):
