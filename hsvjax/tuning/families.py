@@ -219,7 +219,7 @@ class LoadedGains:
 
     ctrl: object
     space: GainSpace
-    scenario: object
+    scenario: _scenarios.Scenario
     vehicle: Vehicle
     gains: dict
     family: str
