@@ -30,7 +30,7 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.highlight
   - pymdownx.snippets:
-      base_path: ["."]
+      base_path: [!relative $config_dir]
       check_paths: true
 
 plugins:

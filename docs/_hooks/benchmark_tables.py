@@ -4,7 +4,9 @@ benchmarks/README.md stays the single source. Each ``## `` section there is one 
 ``### Results ...`` subsections are kept newest first. The line ``<!-- benchmarks:latest -->`` in
 docs/performance.md is replaced by the README's opening paragraphs and script table, then, per
 benchmark, its heading, its command block and the first (newest) ``### Results`` subsection. A
-section without ``### Results`` subsections (one result, or not a script) is shown whole.
+section without ``### Results`` subsections (one result, or not a script) is shown whole. The
+development-session numbers in the results' headings ("(session 12)") are left out: they mean
+nothing to a reader of the site, the dates say when.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import pathlib
 import re
 
 MARKER = "<!-- benchmarks:latest -->"
+_SESSION = re.compile(r",\s*session \d+|\s*\(session \d+\)", re.IGNORECASE)
 SOURCE = pathlib.Path("benchmarks/README.md")
 
 
@@ -46,7 +49,7 @@ def latest_results(text: str) -> str:
             parts.append(f"{heading}\n\n{body.strip()}")
             continue
         command = re.search(r"(?ms)^```bash\n.*?^```", intro)
-        latest = f"{results[0][0]}\n\n{results[0][1].strip()}"
+        latest = f"{_SESSION.sub('', results[0][0])}\n\n{results[0][1].strip()}"
         block = f"{heading}\n\n" + (command.group(0) + "\n\n" if command else "") + latest
         parts.append(block)
     return "\n\n".join(parts) + "\n"
