@@ -1,7 +1,8 @@
 """Griffe extension for the API reference (mkdocstrings), hsvjax's conventions read statically.
 
 - ``from .x import name as name`` (a redundant alias) marks ``name`` as public: it is how hsvjax's
-  ``__init__`` files declare their exports (PEP 484's re-export convention).
+  ``__init__`` files declare their exports (PEP 484's re-export convention); so does a renamed
+  import of the package's own module in an ``__init__`` (``from .x import A as B``).
 - The docstrings are written in a Google-style layout with reStructuredText inline markup. Sphinx
   roles (``:func:`name```, ``:class:`~hsvjax.x.Name```, ...) become code spans (the ``~`` form keeps
   the last component, as Sphinx shows it), and a paragraph ending in ``::`` ends in ``:`` (its
@@ -85,10 +86,14 @@ def rst_to_markdown(text: str) -> str:
 
 class HsvjaxConventions(griffe.Extension):
     def on_alias_instance(self, *, node: Any, alias: griffe.Alias, agent: Any, **kwargs: Any) -> None:
-        if isinstance(node, ast.ImportFrom):
-            for name in node.names:
-                if name.asname and name.asname == name.name == alias.name:
-                    alias.public = True
+        if not isinstance(node, ast.ImportFrom):
+            return
+        in_init = node.level > 0 and getattr(alias.parent, "is_init_module", False)
+        for name in node.names:
+            if name.asname != alias.name or name.asname.startswith("_"):
+                continue
+            if name.asname == name.name or in_init:  # renamed exports of a package's own modules
+                alias.public = True
 
     def on_instance(self, *, node: Any, obj: griffe.Object, agent: Any, **kwargs: Any) -> None:
         if obj.docstring is not None:
