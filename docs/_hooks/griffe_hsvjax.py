@@ -21,7 +21,9 @@ from typing import Any
 
 import griffe
 
-_ROLE = re.compile(r":(?:py:)?(?:func|class|mod|meth|attr|data|obj|exc|const|term|ref):`(~?)([^`]+)`")
+_ROLE = re.compile(
+    r":(?:py:)?(?:func|class|mod|meth|attr|data|obj|exc|const|term|ref):`(~?)([^`]+)`"
+)
 _LITERAL_ALONE = re.compile(r"(?m)(?:^|[ \t]+)::$")  # "text ::" or a line "::": dropped
 _LITERAL_END = re.compile(r"(?m)(?<=\S)::$")  # "text::" -> "text:"
 
@@ -85,7 +87,9 @@ def rst_to_markdown(text: str) -> str:
 
 
 class HsvjaxConventions(griffe.Extension):
-    def on_alias_instance(self, *, node: Any, alias: griffe.Alias, agent: Any, **kwargs: Any) -> None:
+    def on_alias_instance(
+        self, *, node: Any, alias: griffe.Alias, agent: Any, **kwargs: Any
+    ) -> None:
         if not isinstance(node, ast.ImportFrom):
             return
         in_init = node.level > 0 and getattr(alias.parent, "is_init_module", False)
