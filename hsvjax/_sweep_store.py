@@ -173,7 +173,14 @@ def _controller_fingerprint(ctrl) -> dict:
 
 
 # hsvjax modules whose code does not change what a sweep computes (reading, plotting, tuning)
-_NOT_IN_CODE_FINGERPRINT = ("_sweep_store.py", "stats.py", "plotting", "tuning", "studies")
+_NOT_IN_CODE_FINGERPRINT = (
+    "_sweep_store.py",
+    "stats.py",
+    "plotting",
+    "tuning",
+    "studies",
+    "__main__.py",  # the command line's entry (python -m hsvjax)
+)
 
 
 @functools.lru_cache(maxsize=1)

@@ -6,6 +6,8 @@ set-up of the thesis' Chapter 5), 2 % and 20 % cases.
     python tuning/sweep.py --dask-workers 2         # chunks on a local Dask cluster
     python tuning/sweep.py --ad                     # also exact AD sensitivities at the nominal vehicle
 
+The same study as ``hsvjax sweep`` (docs/cli.md), with the same flags.
+
 Plant ``three_mode`` (the 50 %-fuel vehicle) perturbed by ``hj.uncertainty.table_5_1(level)`` (the
 thesis' Table 5.1 mapped onto the curve-fitted model), scenario ``fpa_step`` (7 s, γ 0 → 1° at Mach
 10). Every sampled plant is trimmed at its own start; the controllers are designed once, on the
@@ -22,191 +24,25 @@ Each case is one resumable ``hj.sweep`` folder (``runs/thesis_mc/<controller>-<l
 at any time and start it again to go on. Printed (and written to ``report.md`` in the output
 folder): final γ and Mach statistics (the robustness thesis Tables 5.2, 5.5), the share within ±5/10/20 % of the
 nominal run (Table 5.3), the significant regression coefficients (Tables 5.4, 5.6), failure
-counts; figures ``fan_*.png`` and ``hist_*.png``.
+counts; figures ``fan_*.png`` and ``hist_*.png``; the statistics also in ``summary.json``.
 """
 
 from __future__ import annotations
 
-import argparse
-import pathlib
-import time
+import sys
 
-import jax
+from hsvjax_cli import _sweep_job as job
+from hsvjax_cli import sweep as flags
 
-jax.config.update("jax_enable_x64", True)
-
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-import hsvjax as hj  # noqa: E402
-
-CASES = ("original-2%", "new-2%", "newown-2%", "original-20%", "new-20%", "newown-20%")
-ORIGINAL_K2 = 0.2
-
-# The thesis' Chapter 5 numbers, to set beside ours (form, not digits: its vehicle is not ours).
-THESIS = {
-    "gamma_final": {
-        "original-2%": "1.05 ± 0.07",
-        "new-2%": "1.00 ± 0.02",
-        "original-20%": "0.99 ± 0.17",
-        "new-20%": "0.97 ± 0.08",
-    },
-    "mach_final": {
-        "original-2%": "9.90 ± 0.011",
-        "new-2%": "9.96 ± 0.020",
-        "original-20%": "9.88 ± 0.059",
-        "new-20%": "9.90 ± 0.078",
-    },
-    "bands": {
-        "original-2%": "47 / 89 / 100",
-        "new-2%": "99 / 100 / 100",
-        "original-20%": "35 / 61 / 83",
-        "new-20%": "72 / 90 / 97",
-    },
-}
-
-
-def _thesis(table, case):
-    return THESIS[table].get(case.replace("newown", "new"), "")
-
-
-def controllers(veh):
-    G = hj.controllers.HierarchicalGains
-    return {
-        "new": hj.controllers.Hierarchical.new(veh, gains=G.thesis()),
-        "newown": hj.controllers.Hierarchical.new(veh, gains=G.thesis(), own_trim=True),
-        "original": hj.controllers.Hierarchical.original(veh, gains=G(K2=ORIGINAL_K2)),
-    }
-
-
-def report(outs: dict, ad: dict | None = None) -> str:
-    L = []
-    for var, label in (
-        ("gamma_final", "Final flight-path angle (deg)"),
-        ("mach_final", "Final Mach"),
-    ):
-        L += [
-            f"\n### {label}: statistics (thesis Tables 5.2/5.5)\n",
-            "| case | runs used (failed) | nominal | mean | std | 95 % CI | thesis mean ± std |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for case, out in outs.items():
-            s = hj.stats.summary(out, var)
-            L.append(
-                f"| {case} | {s.n} ({s.n_failed}) | {out.nominal_value(var):.4f} | {s.mean:.4f} | "
-                f"{s.std:.4f} | {s.ci[0]:.4f} – {s.ci[1]:.4f} | {_thesis(var, case)} |"
-            )
-    L += [
-        "\n### Share of final γ within ±5/10/20 % of the nominal run (thesis Table 5.3)\n",
-        "| case | ±5 % | ±10 % | ±20 % | (failed runs counted as outside) | thesis |",
-        "|---|---|---|---|---|---|",
-    ]
-    for case, out in outs.items():
-        b = hj.stats.within_bands(out, "gamma_final")
-        L.append(
-            f"| {case} | {100 * b.share[0]:.0f} % | {100 * b.share[1]:.0f} % | {100 * b.share[2]:.0f} % | "
-            + " / ".join(f"{100 * x:.0f} %" for x in b.share_all)
-            + f" | {_thesis('bands', case)} |"
-        )
-    for var in ("gamma_final", "mach_final"):
-        L.append(
-            f"\n### Significant regression coefficients of {var} (95 % CI; thesis Tables 5.4/5.6)\n"
-        )
-        for case, out in outs.items():
-            r = hj.stats.regression(out, var)
-            L += [f"{case} (R² = {r.r2:.3f}, n = {r.n}):", "```", r.table(), "```"]
-            if ad is not None and case in ad:
-                L += [
-                    "regression vs AD at the nominal vehicle:",
-                    "```",
-                    hj.stats.compare(r, ad[case][var]),
-                    "```",
-                ]
-    L.append("\n### Departures (the thesis reports almost none)\n")
-    for case, out in outs.items():
-        L.append(
-            f"- {case}: {out.n_failed} of {out.n_done} ({100 * out.n_failed / max(out.n_done, 1):.1f} %) "
-            f"failed {out.failures()}"
-        )
-    return "\n".join(L)
+CASES = flags.CASES
+controllers = job.controllers
+report = job.report
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--n", type=int, default=3000, help="runs per case (3000)")
-    p.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
-    p.add_argument("--out", default="runs/thesis_mc", help="output folder (runs/thesis_mc)")
-    p.add_argument("--chunk-size", type=int, default=256)
-    p.add_argument("--seed", type=int, default=1, help="PRNG seed of the samples (1)")
-    p.add_argument(
-        "--dask-workers",
-        type=int,
-        default=0,
-        help="run chunks on a LocalCluster of this many workers",
-    )
-    p.add_argument(
-        "--ad", action="store_true", help="AD sensitivities at the nominal vehicle (slow compile)"
-    )
-    args = p.parse_args(argv)
-    hj.prefer_sequential_scheduler()  # before the first computation
-
-    root = pathlib.Path(args.out)
-    root.mkdir(parents=True, exist_ok=True)
-    veh = hj.presets.three_mode()
-    sc = hj.scenarios.get("fpa_step")
-    ctrls = controllers(veh)
-    client = None
-    if args.dask_workers:
-        from distributed import Client, LocalCluster
-
-        client = Client(
-            LocalCluster(n_workers=args.dask_workers, threads_per_worker=1, processes=True)
-        )
-    outs, ad = {}, {}
-    for case in args.cases:
-        name, level = case.split("-")
-        t0 = time.perf_counter()
-        out = hj.sweep(
-            veh,
-            ctrls[name],
-            sc,
-            hj.uncertainty.table_5_1(level),
-            n=args.n,
-            key=jax.random.key(args.seed),
-            path=root / case,
-            chunk_size=args.chunk_size,
-            client=client,
-        )
-        print(f"{case}: {out} in {time.perf_counter() - t0:.0f} s")
-        outs[case] = out
-        if args.ad:
-            t0 = time.perf_counter()
-            ad[case] = hj.stats.ad_sensitivities(
-                veh, ctrls[name], sc, hj.uncertainty.table_5_1(level)
-            )
-            print(f"  AD sensitivities in {time.perf_counter() - t0:.0f} s")
-    text = report(outs, ad if args.ad else None)
-    print(text)
-    (root / "report.md").write_text(text + "\n")
-    for var in ("gamma", "mach"):
-        fig, axes = plt.subplots(
-            1, len(outs), figsize=(4 * len(outs), 3.2), sharey=True, squeeze=False
-        )
-        for ax, (case, out) in zip(axes[0], outs.items()):
-            hj.plotting.fan(out, var, ax=ax, title=case)
-        fig.tight_layout()
-        fig.savefig(root / f"fan_{var}.png", dpi=120)
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for case, out in outs.items():
-            hj.plotting.histogram(out, var + "_final", ax=ax, label=case)
-        fig.tight_layout()
-        fig.savefig(root / f"hist_{var}.png", dpi=120)
-    print(f"report and figures in {root}/")
-    if client is not None:
-        client.close()
+    p, args = flags.parse_args(argv, description=__doc__.splitlines()[0])
+    return job.main(p, args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
