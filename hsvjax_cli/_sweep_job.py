@@ -106,7 +106,11 @@ def report(outs: dict, ad: dict | None = None) -> str:
             f"\n### Significant regression coefficients of {var} (95 % CI; thesis Tables 5.4/5.6)\n"
         )
         for case, out in outs.items():
-            r = hj.stats.regression(out, var)
+            try:
+                r = hj.stats.regression(out, var)
+            except ValueError as err:  # fewer usable runs than inputs (a small --n)
+                L.append(f"{case}: no regression ({err})")
+                continue
             L += [f"{case} (R² = {r.r2:.3f}, n = {r.n}):", "```", r.table(), "```"]
             if ad is not None and case in ad:
                 L += [

@@ -16,7 +16,7 @@ from ._args import (
     write_atomic,
 )
 
-#: the trim condition when none is given: 85,000 ft at 7,702.0808 ft/s (Mach 7.85, Parker et al. 2007)
+#: the trim condition when none is given: 85,000 ft at 7,702.0808 ft/s (Mach 7.85; the README's example)
 DEFAULT_CONDITION = dict(altitude=85_000.0, speed=7702.0808)
 #: the pairs ``hj.FlightCondition`` takes (the other is solved for)
 PAIRS = (

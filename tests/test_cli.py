@@ -217,7 +217,8 @@ def test_tune_then_sweep_with_its_gains_then_report(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((mc / "summary.json").read_text())
     assert s["cases"]["new-2%"]["n_done"] == 16 and set(s["gains"]) == {"K1", "K2", "K3", "K4"}
-    assert (mc / "report.md").exists() and (mc / "new-2%" / "manifest.json").exists()
+    assert (mc / "new-2%" / "manifest.json").exists()
+    assert "no regression (regression: 16 usable runs" in (mc / "report.md").read_text()
     r = _cli("report", mc)
     assert r.returncode == 0, r.stderr
     assert "new-2%" in r.stdout and "1 of 1 chunks on disk" in r.stdout
