@@ -11,9 +11,14 @@ import importlib.metadata
 
 from . import atmosphere as atmosphere
 from . import presets as presets
+from ._dynamics import AbstractSaturation as AbstractSaturation
 from ._dynamics import Forces as Forces
+from ._dynamics import HardClip as HardClip
 from ._dynamics import Inputs as Inputs
+from ._dynamics import NoClip as NoClip
+from ._dynamics import SmoothClip as SmoothClip
 from ._dynamics import State as State
+from ._dynamics import as_saturation as as_saturation
 from ._dynamics import dynamics as dynamics
 from ._dynamics import forces as forces
 from ._dynamics import output as output

@@ -16,6 +16,8 @@ Units: ft, ft/s, rad, rad/s, s.
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -197,14 +199,76 @@ def forces(veh: Vehicle, x: State, Phi, delta_e, delta_c=None) -> Forces:
     return Forces(T=T, L=L, D=D, M=M, N=N, qbar=qbar, alpha_eff=a)
 
 
-def _clip(u, lo, hi, saturation):
-    if saturation == "hard":
+class AbstractSaturation(eqx.Module):
+    """How the plant limits an actuator command to its range: a strategy object, as diffrax's
+    solvers are. :class:`HardClip` (the physical plant), :class:`SmoothClip` (a C-infinity clip
+    for gradient-based tuning) or :class:`NoClip` (the unsaturated plant, for linear models).
+    Subclass it with a pure ``__call__(u, lo, hi)`` for another model of the limit."""
+
+    @abc.abstractmethod
+    def __call__(self, u, lo, hi):
+        """The command ``u`` as the plant applies it, within ``[lo, hi]`` (arrays broadcast)."""
+
+
+class HardClip(AbstractSaturation):
+    """``clip(u, lo, hi)``: the physical limit. Its derivative is zero on a clipped command (the
+    true derivative of that plant)."""
+
+    def __call__(self, u, lo, hi):
         return jnp.clip(u, lo, hi)
-    if saturation == "smooth":
-        return smooth_clip(u, lo, hi)
-    if saturation == "none":
+
+
+class SmoothClip(AbstractSaturation):
+    """:func:`smooth_clip` with corners of width ``(hi - lo) / sharpness``: equal to ``u`` away
+    from the limits, smooth at them, so gradients see a command that reaches a limit. Larger
+    ``sharpness`` is closer to :class:`HardClip`."""
+
+    sharpness: float = eqx.field(static=True, default=20.0)
+
+    def __check_init__(self):
+        if not (isinstance(self.sharpness, (int, float)) and self.sharpness > 0):
+            raise ValueError(f"SmoothClip: sharpness must be a number > 0, got {self.sharpness!r}.")
+
+    def __call__(self, u, lo, hi):
+        return smooth_clip(u, lo, hi, self.sharpness)
+
+
+class NoClip(AbstractSaturation):
+    """No limit: the command passes unchanged (the unsaturated plant of a linearization)."""
+
+    def __call__(self, u, lo, hi):
         return u
-    raise ValueError(f"saturation must be 'hard', 'smooth' or 'none', got {saturation!r}.")
+
+
+_SATURATION_NAMES = {"hard": HardClip, "smooth": SmoothClip, "none": NoClip}
+
+
+def as_saturation(saturation, where: str = "saturation") -> AbstractSaturation:
+    """The strategy object of ``saturation``: an :class:`AbstractSaturation` as given, or one of
+    the names ``"hard"``, ``"smooth"``, ``"none"`` (accepted for the code written before the
+    objects; they mean ``HardClip()``, ``SmoothClip()``, ``NoClip()``). ``ValueError`` otherwise."""
+    if isinstance(saturation, AbstractSaturation):
+        return saturation
+    if isinstance(saturation, str) and saturation in _SATURATION_NAMES:
+        return _SATURATION_NAMES[saturation]()
+    raise ValueError(
+        f"{where}: saturation must be hj.HardClip(), hj.SmoothClip(sharpness) or hj.NoClip() "
+        f"(or the names 'hard', 'smooth', 'none'), got {saturation!r}."
+    )
+
+
+def _saturation_key(saturation):
+    """The name of a default strategy ("hard", "smooth", "none"), else the object: what sweep
+    folders record, so that folders written before the objects existed still resume."""
+    sat = as_saturation(saturation)
+    for name, cls in _SATURATION_NAMES.items():
+        if sat == cls():
+            return name
+    return sat
+
+
+def _clip(u, lo, hi, saturation):
+    return as_saturation(saturation)(u, lo, hi)
 
 
 def smooth_clip(u, lo, hi, sharpness=20.0):
@@ -224,12 +288,15 @@ def actual_inputs(veh: Vehicle, x: State, u: Inputs) -> Inputs:
     return Inputs(Phi=Phi, delta_e=de, delta_c=dc)
 
 
-def dynamics(t, x: State, u: Inputs, veh: Vehicle, *, saturation: str = "hard") -> State:
+def dynamics(
+    t, x: State, u: Inputs, veh: Vehicle, *, saturation: AbstractSaturation | str = HardClip()
+) -> State:
     """Time derivative of the plant state (control convention ``(t, x, u, params)``).
 
-    ``saturation`` applies to actuator *commands* when the plant has actuator states ("hard"
-    clipping to the vehicle's limits, "smooth" for gradient-based tuning, or "none"); an airframe
-    without actuator states takes its inputs unclipped (trim checks the limits instead).
+    ``saturation`` applies to actuator *commands* when the plant has actuator states
+    (:class:`HardClip` to the vehicle's limits, :class:`SmoothClip` for gradient-based tuning, or
+    :class:`NoClip`); an airframe without actuator states takes its inputs unclipped (trim checks
+    the limits instead).
     """
     del t
     ua = actual_inputs(veh, x, u)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from ._dynamics import Inputs, dynamics, state_names, typical_scale
+from ._dynamics import AbstractSaturation, Inputs, NoClip, dynamics, state_names, typical_scale
 from ._dynamics import outputs as outputs_fn
 from ._trim import TrimPoint
 from ._vehicle import Vehicle
@@ -242,7 +242,7 @@ def linearize(
     *,
     inputs=("Phi", "delta_e"),
     outputs=("V", "gamma"),
-    saturation: str = "none",
+    saturation: AbstractSaturation | str = NoClip(),
 ) -> Linearization:
     """Jacobian linearization of the plant about the trim point ``tp``.
 
@@ -254,8 +254,8 @@ def linearize(
             states are then part of the model). Channels not listed are held at trim. With a
             non-zero ``veh.k_ec`` the elevator drives the ganged canard too.
         outputs: any of V, gamma, h, alpha, theta, Q, Mach, qbar, eta<i>, eta_dot<i>.
-        saturation: passed to :func:`dynamics` for the actuator commands ("none": linear model
-            of the unsaturated plant).
+        saturation: passed to :func:`dynamics` for the actuator commands (default
+            ``hj.NoClip()``: the linear model of the unsaturated plant).
 
     Returns a :class:`Linearization` (A, B, C, D by forward-mode autodiff; vmappable).
     """

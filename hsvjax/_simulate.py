@@ -12,9 +12,9 @@ steps is flagged as well. Saved samples after the end of a run are NaN and ``res
 there. In an ensemble, every member has its own flag and the others are unaffected.
 
 Saturation and gradients: the actuator commands are clipped to the vehicle's limits inside the
-plant. With ``saturation="hard"`` (the default, the physical plant) the derivative of a clipped
-command is zero — the true derivative of that plant, which carries no information about a
-saturated channel. For gain tuning use ``saturation="smooth"``: a C-infinity clip
+plant. With ``saturation=hj.HardClip()`` (the default, the physical plant) the derivative of a
+clipped command is zero — the true derivative of that plant, which carries no information about a
+saturated channel. For gain tuning use ``saturation=hj.SmoothClip()``: a C-infinity clip
 (:func:`hsvjax.smooth_clip`) whose derivative is never exactly zero, so gradient steps can move a
 design out of saturation. No jump times are declared: both variants are continuous in the state.
 
@@ -36,10 +36,13 @@ import numpy as np
 from . import atmosphere
 from ._dynamics import (
     STATE_FIELDS,
+    AbstractSaturation,
     Forces,
+    HardClip,
     Inputs,
     State,
     actual_inputs,
+    as_saturation,
     dynamics,
     forces,
     state_scale,
@@ -319,7 +322,7 @@ def simulate(
     atol: float = 1e-7,
     max_step: float | None = None,
     max_steps: int = 100_000,
-    saturation: str = "hard",
+    saturation: AbstractSaturation | str = HardClip(),
     adjoint=None,
     throw: bool = False,
     stepsize_controller=None,
@@ -335,7 +338,9 @@ def simulate(
         max_step: largest step (s); default the scenario's (0.1 s for Parker et al.'s climb).
         max_steps: solver step cap (explicit, as reverse-mode differentiation needs). The
             three-mode plant's 100 rad/s mode needs ~27,000 steps for the 400 s climb.
-        saturation: "hard" (physical clip), "smooth" (for gradient-based tuning) or "none".
+        saturation: ``hj.HardClip()`` (the physical clip), ``hj.SmoothClip(sharpness)`` (for
+            gradient-based tuning) or ``hj.NoClip()`` (the names "hard", "smooth", "none" are
+            accepted too).
         adjoint: diffrax adjoint (default ``RecursiveCheckpointAdjoint()``: checkpointed backprop).
         throw: raise when the run is not successful (default: return the flagged result).
         stepsize_controller: a diffrax step-size controller for the scaled state (default
@@ -350,6 +355,7 @@ def simulate(
         raise TypeError(
             "simulate(veh, ctrl, scenario): ctrl must be an hsvjax.controllers.Controller."
         )
+    saturation = as_saturation(saturation, "simulate")  # names and objects share one program
     _check_compatible(veh, ctrl, scenario, max_steps, saturation)
     _check_gains(ctrl)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
@@ -391,10 +397,6 @@ def _check_compatible(veh, ctrl, scenario, max_steps, saturation):
     (a deep shape error inside the solver otherwise). Structure only: no array is read."""
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"simulate: max_steps must be an integer >= 1, got {max_steps!r}.")
-    if saturation not in ("hard", "smooth", "none"):
-        raise ValueError(
-            f"simulate: saturation must be 'hard', 'smooth' or 'none', got {saturation!r}."
-        )
     if not isinstance(veh, Vehicle):
         raise TypeError(f"simulate(veh, ...): veh must be an hsvjax.Vehicle, got {type(veh)}.")
     name = type(ctrl).__name__

@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._dynamics import AbstractSaturation, HardClip, _saturation_key, as_saturation
 from ._simulate import simulate_ensemble
 from ._sweep_store import (
     _CHUNK_NAME,
@@ -167,7 +168,7 @@ def sweep(
     client=None,
     threads: int | None = None,
     trajectories=DEFAULT_TRAJECTORIES,
-    saturation: str = "hard",
+    saturation: AbstractSaturation | str = HardClip(),
     rtol: float = 1e-7,
     atol: float = 1e-7,
     max_steps: int = 100_000,
@@ -225,7 +226,7 @@ def sweep(
     batch_size = int(batch_size or min(chunk_size, 256))
     opts = dict(
         batch_size=batch_size,
-        saturation=saturation,
+        saturation=_saturation_key(as_saturation(saturation, "sweep")),
         rtol=float(rtol),
         atol=float(atol),
         max_steps=int(max_steps),

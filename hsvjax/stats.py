@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 import scipy.stats
 
+from ._dynamics import as_saturation
 from ._simulate import simulate
 from ._sweep_store import _VARS
 from .uncertainty import apply_inputs
@@ -260,7 +261,7 @@ def ad_sensitivities(
     outputs=("gamma_final", "mach_final"),
     *,
     at=None,
-    saturation: str = "hard",
+    saturation=None,
     rtol: float = 1e-7,
     atol: float = 1e-7,
     max_steps: int = 100_000,
@@ -271,8 +272,9 @@ def ad_sensitivities(
     (``"gamma_final"`` in deg, ``"mach_final"``, ... of :data:`hsvjax._sweep.VARIABLES`).
 
     Returns ``{output: array (k,)}`` over ``model.names``, in the units of :func:`regression`'s
-    slopes. With ``saturation="hard"`` the derivative through a saturated actuator is zero (the
-    true derivative of that plant); pass ``"smooth"`` for the smoothed plant. Raises
+    slopes. ``saturation`` as :func:`hsvjax.simulate` takes it: with ``hj.HardClip()`` (the default)
+    the derivative through a saturated actuator is zero (the true derivative of that plant); pass
+    ``hj.SmoothClip()`` for the smoothed plant. Raises
     ``RuntimeError`` when the run at that point is not successful. ``mode="reverse"``
     (``jax.jacrev`` with diffrax's checkpointed adjoint) or ``"forward"`` (``jax.jacfwd`` with
     ``diffrax.ForwardMode``; one tangent per input). Compiling the reverse pass through a
@@ -289,7 +291,7 @@ def ad_sensitivities(
     if mode not in ("reverse", "forward"):
         raise ValueError(f"ad_sensitivities: mode must be 'reverse' or 'forward', got {mode!r}.")
     opts = (
-        ("saturation", saturation),
+        ("saturation", as_saturation("hard" if saturation is None else saturation, "stats")),
         ("rtol", float(rtol)),
         ("atol", float(atol)),
         ("max_steps", int(max_steps)),

@@ -39,43 +39,27 @@ import optax
 
 import hsvjax as hj
 from hsvjax import tuning as tu
-from hsvjax.controllers import (
-    OUTPUT_FEEDBACK_GAIN_BOUNDS,
-    AdaptiveBackstepping,
-    FeedbackLinearization,
-    Hierarchical,
-    OutputFeedbackDSC,
-)
-from hsvjax.controllers import with_gains as output_feedback_gains
-from hsvjax.controllers.adaptive_backstepping import GAIN_BOUNDS as BACKSTEPPING_BOUNDS
-from hsvjax.controllers.adaptive_backstepping import with_gains as backstepping_gains
 
 from .tune import CHECKPOINT
+
+#: the main job's --controller names -> hsvjax.tuning's controller families
+FAMILY = dict(
+    new="hierarchical_new",
+    original="hierarchical_original",
+    feedback_linearization="feedback_linearization",
+    backstepping="backstepping",
+    output_feedback="output_feedback",
+)
 
 
 def build(args, veh):
     """(controller, gain space, scenario) for the command line."""
+    bounds = None
     if args.controller in ("new", "original"):
-        scenario = hj.scenarios.get(args.scenario or "fpa_step")
-        ctrl = Hierarchical.new(veh) if args.controller == "new" else Hierarchical.original(veh)
         bounds = tu.HIERARCHICAL_RANGES if args.objective == "lyapunov" else tu.HIERARCHICAL_WIDE
-        space = tu.hierarchical_space(ctrl, bounds=bounds)
-    elif args.controller == "feedback_linearization":
-        scenario = hj.scenarios.get(args.scenario or "parker_climb")
-        ctrl = FeedbackLinearization.parker2007(veh)
-        space = tu.feedback_linearization_space(veh)
-    elif args.controller == "backstepping":
-        scenario = hj.scenarios.get(args.scenario or "altitude_profile")
-        ctrl = AdaptiveBackstepping.sun(hj.scenarios.altitude_profile_vehicle(veh))
-        space = tu.GainSpace(ctrl.gains.as_dict(), BACKSTEPPING_BOUNDS, backstepping_gains)
-    elif args.controller == "output_feedback":
-        scenario = hj.scenarios.get(args.scenario or "climb_output_feedback")
-        ctrl = OutputFeedbackDSC.hou2015(veh, scenario=scenario)
-        space = tu.GainSpace(
-            ctrl.tunable_gains(), OUTPUT_FEEDBACK_GAIN_BOUNDS, output_feedback_gains
-        )
-    else:  # parse_args() refuses other names
-        raise AssertionError(args.controller)
+    ctrl, space, scenario = tu.controller_family(
+        FAMILY[args.controller], veh, bounds=bounds, scenario=args.scenario
+    )
     if args.duration is not None:
         scenario = scenario.with_duration(
             args.duration,
@@ -486,7 +470,15 @@ def run(args, out, *, cache_dir=None, built=None):
             print("\ninterrupted during the evaluations: writing what is done", flush=True)
             sims = None
     # the set: every file to the staging folder, then renamed into place together
-    res.save(out.staging)
+    # a self-describing gains file: hj.tuning.load_gains rebuilds the tuned controller from it
+    res.save(
+        out.staging,
+        space,
+        family=FAMILY[args.controller],
+        vehicle=veh,
+        scenario=scenario,
+        key=args.seed,
+    )
     _write_json(out.file("report.json"), report)
     try:
         if res.history.cost:

@@ -204,6 +204,22 @@ def test_tune_then_sweep_with_its_gains_then_report(tmp_path):
     assert rep["vehicle_file"] == str(veh_file) and rep["iterations"] == 1
     assert len(list(csv.DictReader((run / "history.csv").open()))) == 1
 
+    # the gains file rebuilds the tuned controller: it flies the run of the gains it reports
+    import jax
+
+    from hsvjax import tuning as tu
+
+    loaded = tu.load_gains(run / "gains.json")
+    assert loaded.family == "hierarchical_new" and loaded.data["key"] == 0
+    veh = hj.load_vehicle(veh_file)
+    ctrl, space, _ = tu.controller_family("hierarchical_new", veh, bounds=tu.HIERARCHICAL_WIDE)
+    want = space.with_gains(ctrl, rep["gains_after"])
+    sc = loaded.scenario.with_duration(0.5, n_save=6)
+    a, b = hj.simulate(veh, want, sc), hj.simulate(loaded.vehicle, loaded.ctrl, sc)
+    assert bool(a.ok) and bool(b.ok)
+    for x, y in zip(jax.tree.leaves(a.x), jax.tree.leaves(b.x)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-12, atol=1e-12)
+
     r = _cli("report", run)
     assert r.returncode == 0, r.stderr
     assert "status: complete" in r.stdout and "new on fpa_step (0.5 s)" in r.stdout

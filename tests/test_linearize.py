@@ -235,9 +235,14 @@ def test_to_control_names(parker, parker_trim):
     ]
 
 
-def test_to_control_refuses_a_batch(batch):
-    with pytest.raises(ValueError, match="batch"):
-        batch[1].to_control()
+def test_to_control_of_a_batch_is_one_state_space_per_member(batch):
+    pytest.importorskip("control")
+    systems = batch[1].to_control()
+    assert isinstance(systems, list) and len(systems) == 6
+    for i, sys in enumerate(systems):
+        one = jax.tree.map(lambda a: a[i], batch[1]).to_control()
+        for m in ("A", "B", "C", "D"):
+            np.testing.assert_array_equal(getattr(sys, m), getattr(one, m))
 
 
 # ---- vmap ---------------------------------------------------------------------------------------------

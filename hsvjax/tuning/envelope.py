@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import references, scenarios
+from .._dynamics import AbstractSaturation, HardClip, SmoothClip
 from .._simulate import simulate_ensemble
 from .._trim import FlightCondition, trim
 from .._vehicle import Vehicle
@@ -361,7 +362,7 @@ def envelope_objective(
     excess_limits=OPERATING_LIMITS,
     effort: float = 0.01,
     departure: float = 10.0,
-    saturation: str = "smooth",
+    saturation: AbstractSaturation | str = SmoothClip(),
     rtol: float = 1e-6,
     atol: float = 1e-6,
     max_steps: int = 20_000,
@@ -378,7 +379,7 @@ def envelope_objective(
     alike); the squared command excess beyond ``excess_limits`` (weight ``excess``, see
     :class:`~hsvjax.tuning.CostWeights`); command effort (``effort``); the departure barrier and the
     share of a run lost to a departure (``departure``). No time-in-saturation count (the excess
-    term replaces it). Simulated with ``saturation`` (``"smooth"`` for gradients) to ``max_steps``
+    term replaces it). Simulated with ``saturation`` (``hj.SmoothClip()`` for gradients) to ``max_steps``
     solver steps. ``risk`` aggregates each run over the vehicles, ``over_runs`` the runs (both
     default :class:`~hsvjax.tuning.Mean`). ``vmap_alike``: simulate runs that differ only in
     numbers together, vmapped (one solver loop to compile per kind of run; the members then step
@@ -492,7 +493,14 @@ class EnvelopeValidation:
         return "\n".join(lines)
 
 
-def run_scales(ctrl, runs: dict, vehicles: Vehicle, *, saturation: str = "smooth", **kwargs):
+def run_scales(
+    ctrl,
+    runs: dict,
+    vehicles: Vehicle,
+    *,
+    saturation: AbstractSaturation | str = SmoothClip(),
+    **kwargs,
+):
     """``{name: scale}`` for :func:`envelope_objective`: each run's normalised RMS error with
     ``ctrl`` on ``vehicles`` under ``saturation`` (default the training's smooth clip), so that each
     run's tracking term is 1 at these gains. A run where every vehicle departs takes the largest
@@ -510,12 +518,12 @@ def validate(
     runs: dict,
     vehicles: Vehicle,
     *,
-    saturation: str = "hard",
+    saturation: AbstractSaturation | str = HardClip(),
     max_steps: int = 60_000,
     batch_size: int = 64,
 ) -> EnvelopeValidation:
     """Fly ``ctrl`` through every run of ``runs`` (``{name: Scenario}``) on every vehicle of the
-    batch ``vehicles`` with ``saturation`` (default ``"hard"``: the physical plant) and tabulate
+    batch ``vehicles`` with ``saturation`` (default ``hj.HardClip()``: the physical plant) and tabulate
     the departures and the normalised RMS errors (module notes)."""
     n = int(jnp.shape(vehicles.m)[0])
     first = jax.tree_util.tree_map(lambda a: a[0], vehicles)

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._dynamics import AbstractSaturation, SmoothClip
 from .._frequency import feedback, loop_transfer
 from .._margins import (
     _one_after_another,
@@ -231,12 +232,14 @@ class FlexibleDampingGoal(_LoopGoal):
 
 class _SimGoal(Goal):
     """Common part of the simulation goals: ``scenario`` flown with ``saturation`` (default
-    "smooth") and the solver settings, on ``vehicles`` aggregated by ``risk`` (keyword-only)."""
+    ``hj.SmoothClip()``) and the solver settings, on ``vehicles`` aggregated by ``risk`` (keyword-only)."""
 
     scenario: object = eqx.field(default=None, kw_only=True)
     vehicles: object = eqx.field(default=None, kw_only=True)
     risk: AbstractRisk = eqx.field(default=Mean(), kw_only=True)
-    saturation: str = eqx.field(static=True, default="smooth", kw_only=True)
+    saturation: AbstractSaturation | str = eqx.field(
+        static=True, default=SmoothClip(), kw_only=True
+    )
     rtol: float = eqx.field(default=1e-6, kw_only=True)
     atol: float = eqx.field(default=1e-6, kw_only=True)
     max_steps: int = eqx.field(static=True, default=20_000, kw_only=True)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import atmosphere
+from .._dynamics import AbstractSaturation, SmoothClip
 from .._simulate import Simulation, simulate
 from .._vehicle import Vehicle
 from .lyapunov import lyapunov_criterion
@@ -159,15 +160,15 @@ def _time_mean(ts, a):
 class SimulationCost(eqx.Module):
     """Closed-loop simulation cost of a controller on one vehicle and a scenario: tracking + effort +
     saturation + flexible excitation + departure (see :class:`CostWeights`). Simulated with
-    ``saturation="smooth"`` by default so that the cost has useful gradients where a command
-    saturates (validate with ``"hard"``). ``rtol``/``atol`` as in :func:`hsvjax.simulate`.
+    ``saturation=hj.SmoothClip()`` by default so that the cost has useful gradients where a command
+    saturates (validate with ``hj.HardClip()``). ``rtol``/``atol`` as in :func:`hsvjax.simulate`.
     ``adjoint``: how diffrax differentiates the run (default None: checkpointed reverse mode);
     :func:`hsvjax.tuning.optimize` sets it from its gradient mode (``diffrax.ForwardMode()`` for
     :class:`~hsvjax.tuning.Forward`, a checkpoint count for :class:`~hsvjax.tuning.Reverse`)."""
 
     scenario: Any
     weights: CostWeights | None = None
-    saturation: str = eqx.field(static=True, default="smooth")
+    saturation: AbstractSaturation | str = eqx.field(static=True, default=SmoothClip())
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = eqx.field(static=True, default=20_000)
