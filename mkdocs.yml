@@ -67,6 +67,7 @@ nav:
       - Wilcox et al. 2010: papers/wilcox2010.md
       - Hou et al. 2015: papers/hou2015.md
   - Gain tuning: tuning.md
+  - Command line: cli.md
   - Frequency analysis: frequency.md
   - Uncertainty: uncertainty.md
   - Bad input: bad_input.md
