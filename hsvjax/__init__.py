@@ -7,7 +7,7 @@ the first computation, for XLA's CPU scheduler without its concurrency optimisat
 hsvjax's solver loops run best with), and see the other ``prefer_*`` calls.
 """
 
-import importlib.metadata
+import importlib.metadata as _metadata
 
 from . import atmosphere as atmosphere
 from . import presets as presets
@@ -47,8 +47,8 @@ from ._xla_flags import prefer_sequential_scheduler as prefer_sequential_schedul
 from ._xla_flags import prefer_single_thread as prefer_single_thread
 
 try:
-    __version__ = importlib.metadata.version("hsvjax")
-except importlib.metadata.PackageNotFoundError:  # a source tree that is not installed
+    __version__ = _metadata.version("hsvjax")
+except _metadata.PackageNotFoundError:  # a source tree that is not installed
     __version__ = "0+unknown"
 from . import controllers as controllers
 from . import plotting as plotting
