@@ -718,6 +718,9 @@ class SweepResult:
 
     ``out["gamma_final"]`` (or ``out["gamma"]``) is the final value of every finished run (NaN
     where failed); ``out["fuel_fraction"]`` a parameter column; :meth:`values` drops failed runs.
+    :meth:`to_xarray` (an ``xarray.Dataset`` on ``sample`` and ``time``) and :meth:`to_dataframe`
+    (a ``pandas.DataFrame`` of the per-sample scalars) give the same numbers as tables (the extra
+    ``tables``: ``pip install "hsvjax[tables]"``).
     """
 
     def __init__(self, path):
@@ -832,6 +835,154 @@ class SweepResult:
         if self.nominal is None:
             raise ValueError("this sweep folder has no nominal run (nominal.npz).")
         return self.nominal["final"][base]
+
+    # ---- tables (pandas / xarray; the extra "tables") ---------------------------------------------
+
+    def _table_names(self) -> None:
+        """Refuse input names that would hide an output column of the tables."""
+        taken = {"sample", "time", "result", "result_code", "ok", "t_end", "num_steps"}
+        taken |= {v + "_final" for v in VARIABLES} | set(self.traj)
+        clash = sorted(set(self.param_names) & taken)
+        if clash:
+            raise ValueError(
+                f"sweep tables: the uncertain input(s) {', '.join(clash)} have the name of an "
+                "output column; rename the Param(s) of the model."
+            )
+
+    def _table_attrs(self) -> dict:
+        """The manifest as netCDF-storable attributes (strings and numbers): the identity
+        entries flattened, and the whole manifest as JSON under ``manifest``."""
+        m = self.manifest
+        sc, ctrl = m.get("scenario", {}), m.get("controller", {})
+        veh, model = m.get("vehicle") or {}, m.get("model", {})
+        attrs = {
+            "format": str(m.get("format", "")),
+            "path": str(self.path),
+            "fingerprint": m["fingerprint"],
+            "n": int(self.n),
+            "n_done": self.n_done,
+            "n_failed": self.n_failed,
+            "chunk_size": int(m["chunk_size"]),
+            "key_data": json.dumps(m.get("key_data")),
+            "key_impl": str(m.get("key_impl", "")),
+            "scenario": str(sc.get("name", "")),
+            "scenario_duration": float(sc["duration"]),
+            "scenario_n_save": int(sc["n_save"]),
+            "scenario_fingerprint": str(sc.get("fingerprint", "")),
+            "controller": str(ctrl.get("type", "")),
+            "controller_variant": str(ctrl.get("variant", "")),
+            "vehicle": str(veh.get("name", "")) if isinstance(veh, dict) else "",
+            "model": str(model.get("name", "")),
+            "code_fingerprint": str((m.get("code") or {}).get("hsvjax", "")),
+        }
+        versions = m.get("versions")
+        for k, v in (versions if isinstance(versions, dict) else {}).items():
+            attrs[f"version_{k}"] = str(v)
+        attrs["manifest"] = json.dumps(m, sort_keys=True)
+        return attrs
+
+    def _result_labels(self) -> np.ndarray:
+        names = np.asarray(self.result_names + ("?",))
+        codes = np.where(
+            (self.result >= 0) & (self.result < len(self.result_names)), self.result, -1
+        )
+        return names[codes].astype(str)
+
+    def to_xarray(self, nominal: bool = True):
+        """The sweep as an :class:`xarray.Dataset` (needs ``pip install "hsvjax[tables]"``).
+
+        Dimensions ``sample`` (the finished runs; coordinate: their sample numbers, ``index``)
+        and ``time`` (coordinate: the save grid ``ts``, s). Variables on ``sample``: every
+        uncertain input by name (``params`` columns), ``<var>_final`` for every saved variable
+        (NaN where the run failed), ``t_end``, ``num_steps``, ``result`` (the SimResult name),
+        ``result_code`` (its number) and ``ok``; on ``(sample, time)``: the saved trajectories
+        under their variable name (``gamma``, ``mach``, ...). With ``nominal`` (and a nominal run
+        in the folder): ``nominal_<input>``, ``nominal_<var>_final``, ``nominal_result`` (scalars)
+        and ``nominal_<var>`` (on ``time``). Units are in each variable's ``units`` attribute;
+        the Dataset's attributes are the manifest's (key, n, scenario, controller, model,
+        versions, fingerprint; ``manifest`` holds all of it as JSON).
+
+        The arrays are this object's, not copies, and read-only: ``ds.to_netcdf("sweep.nc")``
+        (h5netcdf or netCDF4 installed) writes it; the sweep folder stays the record."""
+        try:
+            import xarray as xr
+        except ImportError as err:
+            raise ImportError(
+                'SweepResult.to_xarray needs xarray: pip install "hsvjax[tables]" '
+                "(or pip install xarray)."
+            ) from err
+        self._table_names()
+        units = self.manifest.get("units") or {}
+
+        def ro(a):
+            a = np.asarray(a).view()
+            a.flags.writeable = False
+            return a
+
+        def var(dims, a, unit=None, **attrs):
+            if unit is not None:
+                attrs["units"] = unit
+            return xr.Variable(dims, ro(a), attrs)
+
+        data: dict = {}
+        for j, name in enumerate(self.param_names):
+            data[name] = var(("sample",), self.params[:, j], description="uncertain input")
+        for v in VARIABLES:
+            data[v + "_final"] = var(("sample",), self.final[v], units.get(v))
+        data["t_end"] = var(("sample",), self.t_end, "s")
+        data["num_steps"] = var(("sample",), self.num_steps)
+        data["result"] = var(("sample",), self._result_labels())
+        data["result_code"] = var(("sample",), self.result, description="SimResult code")
+        data["ok"] = var(("sample",), self.ok)
+        for v, a in self.traj.items():
+            data[v] = var(("sample", "time"), a, units.get(v))
+        if nominal and self.nominal is not None:
+            nom = self.nominal
+            for j, name in enumerate(self.param_names):
+                data["nominal_" + name] = var((), nom["params"][j])
+            for v in VARIABLES:
+                data[f"nominal_{v}_final"] = var((), nom["final"][v], units.get(v))
+            code = nom["result"]
+            label = self.result_names[code] if 0 <= code < len(self.result_names) else "?"
+            data["nominal_result"] = var((), np.asarray(label))
+            for v, a in nom["traj"].items():
+                data["nominal_" + v] = var(("time",), a, units.get(v))
+        coords = {
+            "sample": var(("sample",), self.index, description="sample number (key, i)"),
+            "time": var(("time",), self.ts, "s"),
+        }
+        return xr.Dataset(data, coords=coords, attrs=self._table_attrs())
+
+    def to_dataframe(self):
+        """The per-sample scalars as a :class:`pandas.DataFrame`, one row per finished run
+        (needs ``pip install "hsvjax[tables]"``).
+
+        Index ``sample`` (the sample numbers); columns: every uncertain input by name,
+        ``<var>_final`` for every saved variable (NaN where the run failed), ``t_end``,
+        ``num_steps``, ``result`` (the SimResult name, a categorical whose categories are all the
+        result names in code order, so ``df.result.cat.codes`` are the codes) and ``ok``.
+        ``df.attrs`` holds the manifest's entries (as in :meth:`to_xarray`). Trajectories are in
+        :meth:`to_xarray`. ``df.to_parquet("sweep.parquet")`` (pyarrow installed) writes it."""
+        try:
+            import pandas as pd
+        except ImportError as err:
+            raise ImportError(
+                'SweepResult.to_dataframe needs pandas: pip install "hsvjax[tables]" '
+                "(or pip install pandas)."
+            ) from err
+        self._table_names()
+        cols: dict = {name: self.params[:, j] for j, name in enumerate(self.param_names)}
+        cols |= {v + "_final": self.final[v] for v in VARIABLES}
+        cols["t_end"] = self.t_end
+        cols["num_steps"] = self.num_steps
+        known = (self.result >= 0) & (self.result < len(self.result_names))
+        cols["result"] = pd.Categorical.from_codes(
+            np.where(known, self.result, -1), categories=list(self.result_names)
+        )
+        cols["ok"] = self.ok
+        df = pd.DataFrame(cols, index=pd.Index(self.index, name="sample"), copy=True)
+        df.attrs = self._table_attrs()
+        return df
 
     def __repr__(self):
         m = self.manifest
