@@ -156,6 +156,8 @@ def test_to_dataframe_round_trip(swept):
 
 
 def test_names_that_hide_an_output_are_refused(swept, monkeypatch):
+    pytest.importorskip("pandas")
+    pytest.importorskip("xarray")
     monkeypatch.setattr(swept, "param_names", ("m", "ok"))
     with pytest.raises(ValueError, match="ok"):
         swept.to_dataframe()
@@ -203,3 +205,14 @@ def _has(engine):
 
     mods = {"h5netcdf": ("h5netcdf", "h5py"), "netcdf4": ("netCDF4",)}[engine]
     return all(importlib.util.find_spec(m) is not None for m in mods)
+
+
+def test_without_the_extra_the_error_names_it(swept, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "xarray", None)  # import xarray raises ImportError
+    monkeypatch.setitem(sys.modules, "pandas", None)
+    with pytest.raises(ImportError, match=r"hsvjax\[tables\]"):
+        swept.to_xarray()
+    with pytest.raises(ImportError, match=r"hsvjax\[tables\]"):
+        swept.to_dataframe()
