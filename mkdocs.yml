@@ -70,6 +70,7 @@ nav:
   - Command line: cli.md
   - Frequency analysis: frequency.md
   - Uncertainty: uncertainty.md
+  - Sweeps on several machines: cluster.md
   - Bad input: bad_input.md
   - References: references.md
   - Performance: performance.md

@@ -214,3 +214,10 @@ class LU(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return True
+
+    # lineax before 0.0.6 asks these instead of assume_full_rank (square, nonsingular: neither)
+    def allow_dependent_columns(self, operator):
+        return False
+
+    def allow_dependent_rows(self, operator):
+        return False
