@@ -78,10 +78,12 @@ from ._sweep_store import (
     _leftover_temporaries,
     _load_manifest,
     _manifest,
+    _package_code_fingerprint,
     _present_chunks,
     _read_chunk,
     _set_aside,
     _suppress_oserror,
+    _versions,
     _write_atomic,
 )
 from ._xla_flags import pool_size as _xla_pool_size
@@ -137,8 +139,27 @@ def _numpy_tree(tree):
     return jax.tree_util.tree_map(lambda x: np.asarray(x) if eqx.is_array(x) else x, tree)
 
 
-def _dask_task(payload: bytes, chunk: int, cache_dir):
-    """A Dask task: float64 first, then unpickle the (numpy) inputs and compute one chunk."""
+def _dask_task(payload: bytes, chunk: int, cache_dir, expect=None):
+    """A Dask task: float64 first, then unpickle the (numpy) inputs and compute one chunk.
+    ``expect``: the client's ``(versions, code fingerprint)``; a worker whose own differ refuses,
+    naming them (its chunks would not be the sweep the manifest describes)."""
+    if expect is not None:
+        versions, code = expect
+        mine = _versions()
+        diffs = [
+            f"{k} {mine.get(k)} (worker) vs {v} (client)"
+            for k, v in versions.items()
+            if mine.get(k) != v
+        ]
+        if _package_code_fingerprint() != code:
+            diffs.append("hsvjax's source differs from the client's")
+        if diffs:
+            import socket
+
+            raise RuntimeError(
+                f"sweep: the Dask worker on {socket.gethostname()} runs other software than the "
+                "client: " + "; ".join(diffs) + ". Install the client's versions on every worker."
+            )
     jax.config.update("jax_enable_x64", True)
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
@@ -392,9 +413,11 @@ def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, o
                 _numpy_tree((veh, ctrl, scenario, model)) + (key_data, n, chunk_size, opts, traj)
             )
             cache_dir = jax.config.jax_compilation_cache_dir
+            expect = (manifest["versions"], manifest["code"]["hsvjax"])
             payload_f = client.scatter(payload, broadcast=True)
             futures = {
-                client.submit(_dask_task, payload_f, c, cache_dir, pure=False): c for c in todo
+                client.submit(_dask_task, payload_f, c, cache_dir, expect, pure=False): c
+                for c in todo
             }
             for fut in as_completed(futures):
                 c = futures[fut]

@@ -184,6 +184,16 @@ def test_dask_cluster_equals_in_process(setup, full, tmp_path):
     _assert_same(out, full)
 
 
+def test_a_dask_worker_with_other_software_refuses_its_chunk():
+    from hsvjax._sweep_store import _package_code_fingerprint, _versions
+
+    versions = dict(_versions(), jax="0.0.1")
+    with pytest.raises(RuntimeError, match=r"jax .* \(worker\) vs 0.0.1 \(client\)"):
+        _sweep._dask_task(b"", 0, None, (versions, _package_code_fingerprint()))
+    with pytest.raises(RuntimeError, match="hsvjax's source differs"):
+        _sweep._dask_task(b"", 0, None, (_versions(), "0" * 64))
+
+
 def test_default_threads_follow_the_xla_pool(monkeypatch):
     """One chunk thread per core, but one when XLA's pool has a single thread (the chunks would
     queue for it); PJRT_NPROC wins over NPROC, as in XLA."""
