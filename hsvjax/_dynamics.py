@@ -288,6 +288,18 @@ def actual_inputs(veh: Vehicle, x: State, u: Inputs) -> Inputs:
     return Inputs(Phi=Phi, delta_e=de, delta_c=dc)
 
 
+def limited_inputs(veh: Vehicle, u: Inputs, saturation=HardClip()) -> Inputs:
+    """``u`` held within the vehicle's limits by ``saturation`` (Φ in ``[Phi_min, Phi_max]``, δe in
+    ``[de_min, de_max]``, δc in ``[dc_min, dc_max]``): the inputs of an airframe without actuator
+    states when its scenario has ``input_limits``."""
+    sat = as_saturation(saturation)
+    return Inputs(
+        Phi=sat(u.Phi, veh.Phi_min, veh.Phi_max),
+        delta_e=sat(u.delta_e, veh.de_min, veh.de_max),
+        delta_c=None if u.delta_c is None else sat(u.delta_c, veh.dc_min, veh.dc_max),
+    )
+
+
 def dynamics(
     t, x: State, u: Inputs, veh: Vehicle, *, saturation: AbstractSaturation | str = HardClip()
 ) -> State:

@@ -45,6 +45,7 @@ from ._dynamics import (
     as_saturation,
     dynamics,
     forces,
+    limited_inputs,
     state_scale,
 )
 from ._trim import trim
@@ -154,7 +155,10 @@ def closed_loop_rhs(veh, ctrl, scenario, saturation):
         u, xc_dot = ctrl.step(t, measure(ctrl, x), xc, r)
         if scenario.canard_input and u.delta_c is None:
             u = Inputs(u.Phi, u.delta_e, jnp.zeros_like(u.delta_e))
-        x_dot = dynamics(t, x, u, plant_at(scenario, veh, t), saturation=saturation)
+        plant = plant_at(scenario, veh, t)
+        if scenario.input_limits and not scenario.actuators:
+            u = limited_inputs(plant, u, saturation)
+        x_dot = dynamics(t, x, u, plant, saturation=saturation)
         if disturbance is not None:
             x_dot = jax.tree_util.tree_map(jnp.add, x_dot, disturbance(t, x))
         return x_dot, xc_dot
@@ -263,8 +267,11 @@ def _simulate(
         u, _ = ctrl.step(t, measure(ctrl, x), xc, r)
         if scenario.canard_input and u.delta_c is None:
             u = Inputs(u.Phi, u.delta_e, jnp.zeros_like(u.delta_e))
+        plant = plant_at(scenario, veh, t)
         ua = actual_inputs(veh, x, u)
-        return u, ua, forces(plant_at(scenario, veh, t), x, ua.Phi, ua.delta_e, ua.delta_c)
+        if scenario.input_limits and not scenario.actuators:
+            ua = limited_inputs(plant, ua, saturation)
+        return u, ua, forces(plant, x, ua.Phi, ua.delta_e, ua.delta_c)
 
     u_cmd, u_act, f = jax.vmap(post)(ts, x_s, xc_s, refs)
     u_cmd, u_act, f = jax.tree_util.tree_map(nanfill, (u_cmd, u_act, f))

@@ -42,6 +42,11 @@ class Scenario(eqx.Module):
     * ``canard_gang``: the gang gain ``k_ec`` the scenario gives a vehicle whose canard is not
       ganged (``k_ec == 0``); a vehicle with its own gang gain keeps it.
 
+    Without actuator states (``actuators=False``) the inputs act on the airframe directly;
+    ``input_limits=True`` then holds them within the vehicle's limits (Φ in ``[Phi_min,
+    Phi_max]``, the surfaces in ``[de_min, de_max]`` and ``[dc_min, dc_max]``) by the run's
+    saturation strategy, as the actuators' commands are held otherwise.
+
     ``plant_schedule`` (optional) makes the plant time-varying, ``(t, veh) -> veh``;
     ``disturbance`` (optional) adds ``(t, x) -> State`` to the plant's state derivative."""
 
@@ -54,6 +59,7 @@ class Scenario(eqx.Module):
     plant_factors: tuple = eqx.field(static=True, default=())
     canard_gang: float | None = eqx.field(static=True, default=None)
     actuators: bool = eqx.field(static=True, default=True)
+    input_limits: bool = eqx.field(static=True, default=False)
     canard_input: bool = eqx.field(static=True, default=False)
     max_step: float = eqx.field(static=True, default=0.1)
     n_save: int = eqx.field(static=True, default=401)
@@ -310,7 +316,8 @@ def thermal_tracking(
     veh: Vehicle | None = None, *, duration: float = 35.0, n_save: int = 701, disturbance=None
 ) -> Scenario:
     """Wilcox et al. 2010's thermoelastic tracking run. Plant ``three_mode`` with the canard as
-    an independent input and ideal actuators (inputs delta_e, delta_c, Phi act directly), starting
+    an independent input and ideal actuators (inputs delta_e, delta_c, Phi act directly, held
+    within the vehicle's limits: Φ in [0.05, 1.5], both surfaces within ±30 deg), starting
     trimmed at Mach 7.5, 85,000 ft; the mode frequencies follow the time-varying temperature
     profile (:class:`hsvjax.thermoelastic.ThermalSchedule`) and a bounded disturbance is added to
     the state derivatives (``disturbance``, default :class:`hsvjax.thermoelastic.BoundedDisturbance`:
@@ -333,6 +340,7 @@ def thermal_tracking(
         reference=ref,
         duration=float(duration),
         actuators=False,
+        input_limits=True,
         canard_input=True,
         n_save=n_save,
         max_step=0.01,

@@ -346,3 +346,26 @@ def test_tanh_gain_gradient_matches_finite_differences(short_case):
         fd = (shifted(name, i, h) - shifted(name, i, -h)) / (2 * h)
         gi = float(g[name] if i is None else g[name][i])
         np.testing.assert_allclose(gi, fd, rtol=2e-4, atol=1e-9 * abs(float(loss(p0))))
+
+
+def test_thermal_tracking_holds_the_inputs_within_the_vehicles_limits(short_case, design):
+    """Wilcox et al.'s run has no actuator states; its inputs are held within the vehicle's limits
+    (Scenario.input_limits): with a fuel-ratio ceiling just above trim, the command passes it and
+    the airframe's Φ stays at it, while without the limits the airframe takes the command."""
+    three, s, ctrl, _, kw = short_case
+    tp = design[2]
+    ceiling = float(tp.u.Phi) + 0.002
+    low = eqx.tree_at(lambda v: v.Phi_max, three, jnp.asarray(ceiling))
+    assert s.input_limits and not s.actuators
+    held = hj.simulate(low, ctrl, s, **kw)
+    free = hj.simulate(low, ctrl, dataclasses.replace(s, input_limits=False), **kw)
+    v = np.asarray(held.valid)
+    cmd, act = np.asarray(held.u_cmd.Phi)[v], np.asarray(held.u.Phi)[v]
+    assert cmd.max() > ceiling + 1e-4  # the law asks for more than the ceiling
+    assert act.max() <= ceiling + 1e-12 and np.all(act >= float(three.Phi_min) - 1e-12)
+    np.testing.assert_array_equal(act, np.clip(cmd, float(three.Phi_min), ceiling))
+    assert np.asarray(free.u.Phi)[np.asarray(free.valid)].max() > ceiling + 1e-4
+    for name, field in (("delta_e", "de"), ("delta_c", "dc")):
+        a = np.asarray(getattr(held.u, name))[v]
+        lo, hi = float(getattr(three, f"{field}_min")), float(getattr(three, f"{field}_max"))
+        assert np.all((a >= lo - 1e-12) & (a <= hi + 1e-12))
