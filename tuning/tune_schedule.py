@@ -17,7 +17,7 @@ Bryson weights): L-BFGS on the closed-form linear envelope objective with the ac
 (``hj.tuning.linear_warm_start_objective``: no simulation). Stage 2 (``--steps``):
 Adam through the simulations of the envelope runs (``hj.tuning.envelope_runs``: the climb, and 0.5 deg
 flight-path and 100 ft/s speed steps at Mach 8, 9 and 10) on a training ensemble of vehicles (+-5 %
-on mass, inertia and the main aerodynamic coefficients), smooth saturation, a penalty on commands
+on mass, inertia and the main aerodynamic coefficients), smooth saturation (``--sharpness``), a penalty on commands
 beyond the operating limits, the departure barrier, and each run's error normalised by the starting
 schedule's (``hj.tuning.envelope_objective``), the runs' costs aggregated by their power mean of
 exponent ``--worst-run-power`` (4: the runs the schedule helps least weigh most). Reverse-mode gradients with checkpoints sized to the
@@ -85,6 +85,13 @@ def parse_args(argv=None):
         default=4.0,
         help="the runs' costs (each a ratio to the start's) are aggregated by their power mean "
         "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more",
+    )
+    p.add_argument(
+        "--sharpness",
+        type=pos(float),
+        default=20.0,
+        help="sharpness of the training's smooth saturation (hj.SmoothClip): larger is closer to "
+        "the hard clip the validation flies",
     )
     p.add_argument(
         "--runs",
@@ -169,9 +176,14 @@ def main(argv=None):
 
     # the objective: each run's error normalised by the starting schedule's
     t = time.perf_counter()
-    scales = tu.run_scales(start, train_runs, train)
+    clip = hj.SmoothClip(args.sharpness)
+    scales = tu.run_scales(start, train_runs, train, saturation=clip)
     obj = tu.envelope_objective(
-        train_runs, train, scales=scales, over_runs=tu.PowerMean(args.worst_run_power)
+        train_runs,
+        train,
+        scales=scales,
+        over_runs=tu.PowerMean(args.worst_run_power),
+        saturation=clip,
     )
     prob = tu.Problem(space, start, obj)
     print(f"run scales (starting schedule, training vehicles): {time.perf_counter() - t:.0f} s")
@@ -249,6 +261,7 @@ def main(argv=None):
             r = v.ratio_to(base)
             print("  normalised error / Bryson's:", " ".join(f"{x:.2f}" for x in r))
     out = dict(
+        options={k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
         n_params=n_par,
         steps=args.steps,
         ratio=ratio,
