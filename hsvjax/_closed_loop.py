@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from . import atmosphere
+from . import _linalg, atmosphere
 from ._dynamics import Inputs, dynamics, state_names
 from ._linearize import Linearization
 from ._trim import TrimPoint
@@ -171,7 +171,7 @@ def _equilibrium(veh, ctrl, tp, scenario, integral):
     # (without), so one Newton step on "commands = trim inputs" solves it exactly.
     _, _, mismatch, _ = _closed_loop_parts(veh, ctrl, tp, scenario, integral)
     m0, J, _ = jax.linearize(mismatch, jnp.zeros(2), has_aux=True)
-    p = -jnp.linalg.solve(jax.vmap(J, out_axes=1)(jnp.eye(2)), m0)
+    p = -_linalg.solve(jax.vmap(J, out_axes=1)(jnp.eye(2)), m0[:, None])[:, 0]
     return mismatch(p)[1]
 
 

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _linalg
 from ._frequency import (
     _state_scale,
 )
@@ -25,7 +26,7 @@ class Modes(eqx.Module):
 
 
 def _modes_core(A):
-    p = jnp.linalg.eigvals(A)
+    p = _linalg.eigvals(A)  # one LAPACK call per member under vmap
     wn = jnp.abs(p)
     zeta = -jnp.real(p) / jnp.where(wn == 0, 1.0, wn)
     zeta = jnp.where(wn == 0, -1.0, zeta)
@@ -68,8 +69,8 @@ def flexible_mode_damping(sys, n_modes: int | None = None) -> Modes:
     def core(A):
         As = A * (sx[None, :] / sx[:, None])
         A0 = jax.lax.stop_gradient(As)
-        w0, V = jnp.linalg.eig(A0)
-        W = jnp.linalg.inv(V)
+        w0, V = _linalg.eig(A0)
+        W = _linalg.inv(V)
         dA = (As - A0).astype(complex)
         p = w0 + jnp.einsum("ij,jk,ki->i", W, dA, V)
         share = jnp.sum(jnp.abs(V) ** 2 * flex_j[:, None], axis=0) / jnp.sum(

@@ -56,7 +56,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .. import atmosphere
+from .. import _linalg, atmosphere
 from .._vehicle import Vehicle
 
 __all__ = [
@@ -282,7 +282,7 @@ def fit_driver_functions(veh: Vehicle, n: int = 21) -> DriverFits:
     X3 = jnp.stack([one, eta[:, 0], A], axis=1)
     out = []
     for X, f in ((X1, f1), (X2, f2), (X3, f3)):
-        coef = jnp.linalg.lstsq(X, f)[0]
+        coef = _linalg.lstsq(X, f)
         res = X @ coef - f
         out.append(
             (

@@ -54,6 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _linalg
 from .._dynamics import Inputs, State
 from .._linearize import linearize
 from .base import Controller
@@ -289,7 +290,7 @@ def design(veh, tp, *, Q=None, R=None, B0=None):
             f"got {B0.shape}."
         )
     CB0 = B0[np.array([d.state_names.index(s) for s in OUTPUTS])]  # C selects V, alpha, Q
-    arrays = dict(arrays, CB0_inv=jnp.linalg.inv(CB0))
+    arrays = dict(arrays, CB0_inv=_linalg.inv(CB0))
     return arrays, eqx.tree_at(lambda x: (x.B0, x.CB0), d, (B0, CB0))
 
 
@@ -325,14 +326,14 @@ def _design(veh, tp, Q, R):
         .at[2, ia]
         .set(1.0)
     )
-    G = Cs @ jnp.linalg.solve(-Am, B)
-    Bm = B @ jnp.linalg.inv(G)
+    G = Cs @ _linalg.solve(-Am, B)
+    Bm = B @ _linalg.inv(G)
     CB0 = lin.C @ lin.B
     arrays = dict(
         Am=Am,
         Bm=Bm,
         Cm=Cm,
-        CB0_inv=jnp.linalg.inv(CB0),
+        CB0_inv=_linalg.inv(CB0),
         y_trim=jnp.stack([tp.x.V, tp.x.alpha, tp.x.Q]),
         u_trim=lin.u0,
         command_trim=jnp.stack([tp.x.V, tp.x.gamma]),
