@@ -153,3 +153,29 @@ def test_table_5_1_levels_and_batched_vehicles(key, three):
     assert (
         eqx.partition(small.inputs, eqx.is_array)[1] == eqx.partition(big.inputs, eqx.is_array)[1]
     )
+
+
+def test_scale_model_takes_a_distribution_object(key):
+    from hsvjax.uncertainty import Distribution, LogNormal, Normal, Uniform
+
+    m = U.scale_model(("m", "Iyy"), dist=Uniform(0.9, 1.1))
+    vals = np.asarray(m.sample_batch(key, jnp.arange(400)))
+    assert vals.shape == (400, 2) and vals.min() >= 0.9 and vals.max() <= 1.1
+    assert vals.min() < 0.92 and vals.max() > 1.08  # the whole interval, not the default ±5 %
+    # the names stay aliases: "uniform" is Uniform(1 - rel, 1 + rel), draw for draw
+    a = U.scale_model(("m",), rel=0.05).sample_batch(key, jnp.arange(8))
+    b = U.scale_model(("m",), dist=Uniform(0.95, 1.05)).sample_batch(key, jnp.arange(8))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    n = U.scale_model(("m",), dist=Normal(1.0, 0.02, truncate=3.0))
+    v = np.asarray(n.sample_batch(key, jnp.arange(2000)))
+    assert abs(v.std() - 0.02) < 0.003 and np.all(np.abs(v - 1.0) <= 0.06 + 1e-12)
+    assert np.all(
+        np.asarray(
+            U.scale_model(("m",), dist=LogNormal(1.0, 0.1)).sample_batch(key, jnp.arange(50))
+        )
+        > 0
+    )
+    with pytest.raises(ValueError, match="Distribution of the factor"):
+        U.scale_model(("m",), dist="triangular")
+    with pytest.raises(TypeError):
+        Distribution()  # abstract

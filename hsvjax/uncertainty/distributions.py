@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import math
 
 import equinox as eqx
@@ -17,14 +18,18 @@ def _f64(x):
 
 
 class Distribution(eqx.Module):
-    """A scalar distribution: ``sample(key)`` returns one float64 draw; ``center`` its nominal."""
+    """A scalar distribution: ``sample(key)`` returns one float64 draw; ``center`` its nominal.
+    Abstract: :class:`Normal`, :class:`Uniform` and :class:`LogNormal` are the final ones (subclass
+    it with both for another)."""
 
+    @abc.abstractmethod
     def sample(self, key):
-        raise NotImplementedError
+        """One float64 draw from the key."""
 
     @property
+    @abc.abstractmethod
     def center(self) -> float:
-        raise NotImplementedError
+        """The nominal value (mean, midpoint or median)."""
 
     def scaled(self, sigma) -> Distribution:
         """The same distribution with another relative standard deviation (normals only)."""

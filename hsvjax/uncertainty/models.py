@@ -449,18 +449,28 @@ def normal(name, pct, fields=None, *, truncate=4.0, description=""):
 def scale_model(
     fields=("m", "Iyy", "CM_alpha", "CL_alpha", "CL_de", "CD_0"),
     rel: float = 0.05,
-    dist: str = "uniform",
+    dist: Distribution | str = "uniform",
 ) -> Model:
-    """A simple model: each named field scaled by an independent factor, uniform on
-    ``[1 - rel, 1 + rel]`` (``dist="uniform"``) or normal with σ = ``rel`` (``"normal"``,
+    """A simple model: each named field scaled by an independent factor drawn from ``dist``: a
+    :class:`Distribution` of the factor (e.g. ``Uniform(0.9, 1.1)``, ``Normal(1.0, 0.05,
+    truncate=4)``, ``LogNormal(1.0, 0.05)``; ``rel`` is then not used), or the names
+    ``"uniform"`` (``Uniform(1 - rel, 1 + rel)``, the default) and ``"normal"`` (``Normal(1, rel)``
     truncated at ±4σ)."""
-    if dist not in ("uniform", "normal"):
-        raise ValueError(f"scale_model: dist must be 'uniform' or 'normal', got {dist!r}.")
-    if dist == "uniform":
+    if isinstance(dist, Distribution):
+        inputs = [Param(f, dist, (f,), "scale", None, "") for f in fields]
+        name = f"scale-{type(dist).__name__.lower()}"
+    elif dist == "uniform":
         inputs = [uniform(f, 1.0 - rel, 1.0 + rel, (f,), nominal=1.0) for f in fields]
-    else:
+        name = f"scale-{dist}-{rel:g}"
+    elif dist == "normal":
         inputs = [normal(f, 100.0 * rel, (f,)) for f in fields]
-    return Model(inputs, name=f"scale-{dist}-{rel:g}")
+        name = f"scale-{dist}-{rel:g}"
+    else:
+        raise ValueError(
+            "scale_model: dist must be a Distribution of the factor (e.g. "
+            f"hj.uncertainty.Uniform(0.95, 1.05)) or 'uniform' / 'normal', got {dist!r}."
+        )
+    return Model(inputs, name=name)
 
 
 def uniform(name, low, high, fields=None, *, nominal=None, description=""):
