@@ -115,6 +115,23 @@ class Simulation(eqx.Module):
         out = np.select(hits, _RESULT_NAMES, default="unknown")
         return str(out) if out.ndim == 0 else out
 
+    def __repr__(self):
+        """A short summary (the arrays are the fields): the outcome, how far the run got and its
+        samples; for an ensemble, how many members ended how."""
+        try:
+            status = self.status
+            t_end = np.asarray(self.t_end)
+        except Exception:  # traced values (inside jit): no numbers to show
+            return "Simulation(<traced>)"
+        n = int(np.shape(self.ts)[-1])
+        if isinstance(status, str):
+            return f"Simulation({status}, t_end = {float(t_end):.3f} s, {n} samples)"
+        names, counts = np.unique(status, return_counts=True)
+        parts = ", ".join(f"{c} {k}" for k, c in zip(names, counts))
+        return f"Simulation(ensemble of {status.size}: {parts}; {n} samples each)"
+
+    __str__ = __repr__
+
     @property
     def gamma(self):
         return self.x.theta - self.x.alpha

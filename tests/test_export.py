@@ -159,3 +159,25 @@ def test_vehicle_files_carry_a_format_version_and_old_files_still_read(parker, t
         hj.vehicle_from_dict({**data, "format_version": hj.VEHICLE_FORMAT_VERSION + 1})
     with pytest.raises(ValueError, match="positive integer"):
         hj.vehicle_from_dict({**data, "format_version": "1"})
+
+
+def test_results_print_as_short_summaries(three, short_fpa):
+    ctrl = hj.controllers.Hierarchical.new(three)
+    r = hj.simulate(three, ctrl, short_fpa)
+    assert repr(r) == "Simulation(successful, t_end = 1.000 s, 11 samples)" and str(r) == repr(r)
+    pair = jax.tree.map(lambda a: jnp.stack([a, a]), r)
+    assert repr(pair) == "Simulation(ensemble of 2: 2 successful; 11 samples each)"
+    res = tu.TuningResult(
+        gains=dict(K1=np.asarray(0.5)),
+        cost=0.25,
+        initial_cost=0.7,
+        history=tu.History(),
+        ctrl=ctrl,
+        n_evals=3,
+        wall=1.25,
+        method="adam",
+        stopped="steps",
+    )
+    assert repr(res) == (
+        "TuningResult(adam: cost 0.7 -> 0.25 in 3 evaluations, 1.2 s, stopped: steps; K1=0.5)"
+    )

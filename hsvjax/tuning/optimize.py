@@ -125,6 +125,23 @@ class TuningResult:
     gradient: object = None
     initial_gains_cost: float = float("nan")
 
+    def __repr__(self):
+        """A short summary: method, costs, budget, why it stopped and the gains (the history and
+        the controller are fields)."""
+        gains = ", ".join(
+            f"{k}={np.array2string(np.asarray(v), precision=4, separator=', ')}"
+            for k, v in self.gains.items()
+        )
+        return (
+            f"TuningResult({self.method}: cost {self.initial_cost:.6g} -> {self.cost:.6g} in "
+            f"{self.n_evals} evaluations, {self.wall:.1f} s"
+            + (f", stopped: {self.stopped}" if self.stopped else "")
+            + (f", {self.n_bad_gradients} bad gradients" if self.n_bad_gradients else "")
+            + f"; {gains})"
+        )
+
+    __str__ = __repr__
+
     def save(
         self,
         folder,
