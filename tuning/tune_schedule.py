@@ -89,7 +89,7 @@ def parse_args(argv=None):
     p.add_argument(
         "--sharpness",
         type=pos(float),
-        default=20.0,
+        default=50.0,
         help="sharpness of the training's smooth saturation (hj.SmoothClip): larger is closer to "
         "the hard clip the validation flies",
     )
