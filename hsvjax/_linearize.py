@@ -104,11 +104,12 @@ class Linearization(eqx.Module):
 
         return nest((), A.shape[:-2])
 
-    def save(self, path) -> None:
+    def save(self, path, *, extra: dict | None = None) -> None:
         """Write ``A``, ``B``, ``C``, ``D``, the trim ``x0``/``u0`` and the state, input and output
         names to a MATLAB ``.mat`` file (``scipy.io.savemat``; the names as cell arrays of texts)
         or a numpy ``.npz``, by the file's suffix. :meth:`load` reads either back. A batch is
-        written with its leading dimensions."""
+        written with its leading dimensions. ``extra``: more arrays to store beside them (e.g. the
+        poles and zeros), by name; :meth:`load` ignores them."""
         import pathlib
 
         import numpy as np
@@ -122,6 +123,10 @@ class Linearization(eqx.Module):
             x0=np.asarray(self.x0),
             u0=np.asarray(self.u0),
         )
+        clash = set(extra or {}) & (set(data) | {"state_names", "input_names", "output_names"})
+        if clash:
+            raise ValueError(f"Linearization.save: extra may not replace {sorted(clash)}.")
+        data.update({k: np.asarray(v) for k, v in (extra or {}).items()})
         names = dict(
             state_names=list(self.state_names),
             input_names=list(self.input_names),

@@ -101,30 +101,8 @@ class _Command:
             nmp = zeros[zeros.real > 1e-6]
             print("  non-minimum-phase zeros: " + (", ".join(_complex(z) for z in nmp) or "none"))
         if args.out is not None:
-            data = dict(
-                A=np.asarray(lin.A),
-                B=np.asarray(lin.B),
-                C=np.asarray(lin.C),
-                D=np.asarray(lin.D),
-                x0=np.asarray(lin.x0),
-                u0=np.asarray(lin.u0),
-                poles=poles,
-            )
-            if self.with_zeros:
-                data["zeros"] = zeros
-            names = dict(
-                state_names=lin.state_names,
-                input_names=lin.input_names,
-                output_names=lin.output_names,
-            )
-            if args.out.endswith(".mat"):
-                import scipy.io
-
-                cells = {k: np.array(v, dtype=object) for k, v in names.items()}
-                write_atomic(args.out, lambda f: scipy.io.savemat(f, {**data, **cells}))
-            else:
-                strings = {k: np.array(v, dtype=str) for k, v in names.items()}
-                write_atomic(args.out, lambda f: np.savez(f, **data, **strings))
+            extra = dict(poles=poles, zeros=zeros) if self.with_zeros else dict(poles=poles)
+            write_atomic(args.out, lambda f: lin.save(f, extra=extra))
             print(f"\nwrote {args.out}")
         return 0
 

@@ -38,6 +38,15 @@ def test_mat_file_reads_in_scipy_as_the_same_matrices(lin, tmp_path):
     assert [str(np.ravel(x)[0]) for x in np.ravel(raw["state_names"])] == list(lin.state_names)
 
 
+def test_linearization_file_keeps_extra_arrays_beside_the_model(lin, tmp_path):
+    poles = np.linalg.eigvals(np.asarray(lin.A))
+    lin.save(tmp_path / "lin.npz", extra=dict(poles=poles))
+    with np.load(tmp_path / "lin.npz") as f:
+        np.testing.assert_array_equal(f["poles"], poles)
+    with pytest.raises(ValueError, match="may not replace"):
+        lin.save(tmp_path / "x.npz", extra=dict(A=np.eye(2)))
+
+
 def test_linearization_file_refuses_other_suffixes(lin, tmp_path):
     with pytest.raises(ValueError, match=r"\.mat .*\.npz"):
         lin.save(tmp_path / "lin.csv")
