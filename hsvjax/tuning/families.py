@@ -148,7 +148,7 @@ def _versions() -> dict:
     )
 
 
-def _finite_bound(b: float):
+def _json_bound(b: float):
     return b if math.isfinite(b) else ("inf" if b > 0 else "-inf")
 
 
@@ -189,7 +189,7 @@ def save_gains(
         scenario=scen_name,
         key=key,
         gains={k: np.asarray(v, dtype=float).tolist() for k, v in gains.items()},
-        bounds={k: [_finite_bound(lo), _finite_bound(hi)] for k, (lo, hi) in space.bounds.items()},
+        bounds={k: [_json_bound(lo), _json_bound(hi)] for k, (lo, hi) in space.bounds.items()},
         free=list(space.free),
         versions=_versions(),
         vehicle=vehicle_to_dict(veh),
