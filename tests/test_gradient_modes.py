@@ -45,6 +45,9 @@ def _s2(duration=0.5):
 @pytest.fixture(scope="module")
 def warm_simulate():
     veh, scenario, ctrl = _s2()
+    # Another test in this worker may already have compiled this very call; start from empty
+    # in-memory caches so the counter is known to see a first trace.
+    jax.clear_caches()
     with count_traces() as n:
         jax.block_until_ready(hj.simulate(veh, ctrl, scenario, rtol=1e-7))
     return n[0]
