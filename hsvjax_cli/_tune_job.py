@@ -74,7 +74,7 @@ def objective(args, veh, scenario, key):
     """(training objective, held-out objective or None)."""
     if args.objective == "lyapunov":
         grid = tu.condition_grid(veh, n=3)
-        return tu.LyapunovObjective(veh, grid), None
+        return tu.lyapunov_objective(veh, grid), None
     cost = tu.SimulationCost(scenario)
     if args.objective == "nominal" or args.ensemble <= 1:
         return tu.Nominal(cost, veh), None

@@ -27,7 +27,7 @@ def lyap_problem(veh3):
     grid = tu.condition_grid(veh3, n=2)
     ctrl = Hierarchical.original(veh3)
     space = tu.hierarchical_space(ctrl)
-    return tu.Problem(space, ctrl, tu.LyapunovObjective(veh3, grid))
+    return tu.Problem(space, ctrl, tu.lyapunov_objective(veh3, grid))
 
 
 def test_gain_space_bounds_and_roundtrip():

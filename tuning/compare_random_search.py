@@ -74,8 +74,8 @@ def setup(case, args, seed):
         veh = hj.presets.three_mode()
         ctrl = Hierarchical.original(veh)
         space = tu.hierarchical_space(ctrl)
-        prob = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 3)))
-        val = tu.Problem(space, ctrl, tu.LyapunovObjective(veh, _grid(veh, 4)))
+        prob = tu.Problem(space, ctrl, tu.lyapunov_objective(veh, _grid(veh, 3)))
+        val = tu.Problem(space, ctrl, tu.lyapunov_objective(veh, _grid(veh, 4)))
         return prob, val, dict(starts_frac=0.05, lr=0.1), 100
     if case in ("fpa-new", "fpa-original"):
         veh = hj.presets.three_mode()

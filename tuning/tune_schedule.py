@@ -101,6 +101,13 @@ def parse_args(argv=None):
         + ", ".join(repr(n) for n in RUN_NAMES)
         + "); default all",
     )
+    p.add_argument(
+        "--init",
+        metavar="GAINS_JSON",
+        default=None,
+        help="start stage 2 from the gains of an earlier run's gains.json (to refine it with other "
+        "options; the run scales stay those of the Bryson start, so costs compare across runs)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the training ensemble")
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
     p.add_argument("--out", default="out/tune_schedule", help="output folder")
@@ -229,6 +236,12 @@ def main(argv=None):
             flush=True,
         )
 
+    if args.init is not None:
+        if args.warm_start:
+            raise SystemExit("tune_schedule: give --init or --warm-start, not both.")
+        params = space.params({**space.initial, **_read_gains(args.init, space.names)})
+        print(f"stage 2 starts from {args.init}", flush=True)
+
     # stage 2: through the simulations
     t = time.perf_counter()
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
@@ -285,6 +298,27 @@ def main(argv=None):
         "history.csv, validation.json, convergence.png, validation.png"
     )
     return 0
+
+
+def _read_gains(path, names):
+    """The gains of an earlier run's ``gains.json`` (``TuningResult.save``), checked against the
+    space's names."""
+    import numpy as np
+
+    try:
+        with open(path) as f:
+            gains = json.load(f)["gains"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise SystemExit(
+            f"tune_schedule: --init {path}: not the gains.json of an earlier run ({err!r})."
+        ) from None
+    missing = [n for n in names if n not in gains]
+    if missing:
+        raise SystemExit(
+            f"tune_schedule: --init {path} lacks the gains {missing}; give the gains.json of a "
+            "run with the same --fixed-anti-windup setting."
+        )
+    return {n: np.asarray(gains[n], dtype=float) for n in names}
 
 
 def _plots(out, res, val, runs):

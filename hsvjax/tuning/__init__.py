@@ -77,9 +77,9 @@ from .objectives import SEQUENTIAL_UP_TO as SEQUENTIAL_UP_TO
 from .objectives import CostWeights as CostWeights
 from .objectives import Ensemble as Ensemble
 from .objectives import LyapunovCost as LyapunovCost
-from .objectives import LyapunovObjective as LyapunovObjective
 from .objectives import Nominal as Nominal
 from .objectives import SimulationCost as SimulationCost
+from .objectives import lyapunov_objective as lyapunov_objective
 from .optimize import History as History
 from .optimize import TuningResult as TuningResult
 from .optimize import default_optimizer as default_optimizer
@@ -105,3 +105,18 @@ from .spaces import GainSpace as GainSpace
 from .spaces import feedback_linearization_space as feedback_linearization_space
 from .spaces import hierarchical_space as hierarchical_space
 from .spaces import rise_space as rise_space
+
+
+def __getattr__(name):
+    # deprecated spellings, kept for one release
+    if name == "LyapunovObjective":
+        import warnings
+
+        warnings.warn(
+            "hsvjax.tuning.LyapunovObjective is deprecated: use hsvjax.tuning.lyapunov_objective "
+            "(the same function, named as a function).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return lyapunov_objective
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -21,11 +21,10 @@ enough. During the optimisation the smooth versions of the measures are used; th
 (:class:`GoalResult`) evaluates the exact ones and says which hard goals hold.
 """
 
-from __future__ import annotations
-
 import abc
 import math
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -69,17 +68,20 @@ def _is_batched(vehicles):
 
 
 class Goal(eqx.Module):
-    """A tuning goal (see the module docstring). Concrete goals define :meth:`measure`, the
-    bound, the scale and whether the bound is an upper or a lower one."""
+    """A tuning goal (see the module docstring), abstract. A final goal class supplies
+    :meth:`measure`, the ``bound`` (a field or a property naming it in the goal's own words), the
+    ``scale``, the ``vehicles`` and the ``risk``, and says with the class variable ``upper``
+    whether the bound is an upper (``value <= bound``) or a lower one."""
+
+    vehicles: eqx.AbstractVar[object]
+    risk: eqx.AbstractVar[AbstractRisk]
+    scale: eqx.AbstractVar[float]
+    bound: eqx.AbstractVar[float]
+    upper: eqx.AbstractClassVar[bool]
 
     @abc.abstractmethod
     def measure(self, ctrl, veh, smooth: bool):
         """The goal's quantity for ``ctrl`` on one vehicle (natural units)."""
-
-    @property
-    @abc.abstractmethod
-    def upper(self) -> bool:
-        """True for an upper bound (value <= bound), False for a lower bound."""
 
     def _bound_scale(self):
         return self.bound, self.scale
@@ -92,7 +94,7 @@ class Goal(eqx.Module):
 
     def violations(self, ctrl, smooth: bool = True):
         """Per-vehicle violations (a scalar for one vehicle)."""
-        veh = self.vehicles  # type: ignore[attr-defined]
+        veh = self.vehicles
         if _is_batched(veh):
             return jax.vmap(lambda v: self._normalise(self.measure(ctrl, v, smooth)))(veh)
         return self._normalise(self.measure(ctrl, veh, smooth))
@@ -100,7 +102,7 @@ class Goal(eqx.Module):
     def violation(self, ctrl, key=None, smooth: bool = True):
         """The aggregated violation (``<= 0``: the goal holds)."""
         v = self.violations(ctrl, smooth)
-        return self.risk(v) if jnp.ndim(v) else v  # type: ignore[attr-defined]
+        return self.risk(v) if jnp.ndim(v) else v
 
     def value(self, ctrl, smooth: bool = False):
         """The aggregated quantity in natural units (the bound moved by the violation)."""
@@ -161,9 +163,7 @@ class DiskMarginGoal(_LoopGoal):
     scale: float = eqx.field(default=0.1, kw_only=True)
     temperature: float = eqx.field(default=0.005, kw_only=True)
 
-    @property
-    def upper(self):
-        return False
+    upper: ClassVar[bool] = False
 
     @property
     def bound(self):
@@ -193,9 +193,7 @@ class PhaseMarginGoal(_LoopGoal):
     scale: float = eqx.field(default=10.0, kw_only=True)
     temperature: float = eqx.field(default=1.0, kw_only=True)
 
-    @property
-    def upper(self):
-        return False
+    upper: ClassVar[bool] = False
 
     @property
     def bound(self):
@@ -217,9 +215,7 @@ class FlexibleDampingGoal(_LoopGoal):
     scale: float = eqx.field(default=0.01, kw_only=True)
     temperature: float = eqx.field(default=0.0005, kw_only=True)
 
-    @property
-    def upper(self):
-        return False
+    upper: ClassVar[bool] = False
 
     @property
     def bound(self):
@@ -293,9 +289,7 @@ class OvershootGoal(_StepGoal):
     scale: float = eqx.field(default=5.0, kw_only=True)
     width: float = eqx.field(default=0.01, kw_only=True)
 
-    @property
-    def upper(self):
-        return True
+    upper: ClassVar[bool] = True
 
     @property
     def bound(self):
@@ -318,9 +312,7 @@ class SettlingTimeGoal(_StepGoal):
     scale: float = eqx.field(default=1.0, kw_only=True)
     width: float = eqx.field(default=0.01, kw_only=True)
 
-    @property
-    def upper(self):
-        return True
+    upper: ClassVar[bool] = True
 
     @property
     def bound(self):
@@ -352,9 +344,7 @@ class ElevatorPeakGoal(_SimGoal):
     scale: float = eqx.field(default=math.radians(1.0), kw_only=True)
     width: float = eqx.field(default=math.radians(0.05), kw_only=True)
 
-    @property
-    def upper(self):
-        return True
+    upper: ClassVar[bool] = True
 
     @property
     def bound(self):
@@ -381,9 +371,7 @@ class TrackingGoal(_SimGoal):
     max_cost: float = eqx.field(default=0.0, kw_only=True)
     scale: float = eqx.field(default=1.0, kw_only=True)
 
-    @property
-    def upper(self):
-        return True
+    upper: ClassVar[bool] = True
 
     @property
     def bound(self):
@@ -395,9 +383,20 @@ class TrackingGoal(_SimGoal):
         return sum(t[k] for k in keys)
 
 
-class AtMost(Goal):
-    """A user goal ``fn(ctrl, veh) <= bound`` (``fn`` pure and differentiable; ``smooth_fn``
-    optional, used during the optimisation)."""
+class _UserGoal(Goal):
+    """A goal on a user's function ``fn(ctrl, veh)`` (pure and differentiable; ``smooth_fn``, when
+    given, is used during the optimisation): :class:`AtMost`, :class:`AtLeast`, :class:`Minimize`."""
+
+    fn: eqx.AbstractVar[Callable]
+    smooth_fn: eqx.AbstractVar[Callable | None]
+
+    def measure(self, ctrl, veh, smooth):
+        f = self.smooth_fn if (smooth and self.smooth_fn is not None) else self.fn
+        return f(ctrl, veh)
+
+
+class AtMost(_UserGoal):
+    """A user goal ``fn(ctrl, veh) <= bound``."""
 
     fn: Callable = eqx.field(static=True)
     bound: float = 0.0
@@ -405,17 +404,10 @@ class AtMost(Goal):
     risk: AbstractRisk = Mean()
     scale: float = 1.0
     smooth_fn: Callable | None = eqx.field(static=True, default=None)
-
-    @property
-    def upper(self):
-        return True
-
-    def measure(self, ctrl, veh, smooth):
-        f = self.smooth_fn if (smooth and self.smooth_fn is not None) else self.fn
-        return f(ctrl, veh)
+    upper: ClassVar[bool] = True
 
 
-class AtLeast(Goal):
+class AtLeast(_UserGoal):
     """A user goal ``fn(ctrl, veh) >= bound``."""
 
     fn: Callable = eqx.field(static=True)
@@ -424,18 +416,17 @@ class AtLeast(Goal):
     risk: AbstractRisk = Mean()
     scale: float = 1.0
     smooth_fn: Callable | None = eqx.field(static=True, default=None)
-
-    @property
-    def upper(self):
-        return False
-
-    def measure(self, ctrl, veh, smooth):
-        f = self.smooth_fn if (smooth and self.smooth_fn is not None) else self.fn
-        return f(ctrl, veh)
+    upper: ClassVar[bool] = False
 
 
-def Minimize(fn, *, vehicles=None, risk: AbstractRisk | None = None, scale: float = 1.0) -> AtMost:
-    """A soft goal that minimises ``fn(ctrl, veh) / scale`` (an :class:`AtMost` with bound 0)."""
-    return AtMost(
-        fn=fn, bound=0.0, vehicles=vehicles, risk=Mean() if risk is None else risk, scale=scale
-    )
+class Minimize(_UserGoal):
+    """A soft goal that minimises ``fn(ctrl, veh) / scale`` over ``vehicles`` aggregated by
+    ``risk`` (a goal ``fn <= 0``; as a hard goal it asks for ``fn <= 0``)."""
+
+    fn: Callable = eqx.field(static=True)
+    vehicles: object = eqx.field(default=None, kw_only=True)
+    risk: AbstractRisk = eqx.field(default=Mean(), kw_only=True)
+    scale: float = eqx.field(default=1.0, kw_only=True)
+    smooth_fn: Callable | None = eqx.field(static=True, default=None, kw_only=True)
+    bound: ClassVar[float] = 0.0
+    upper: ClassVar[bool] = True

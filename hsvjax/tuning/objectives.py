@@ -7,7 +7,7 @@ resampled ensembles, a key). A *per-vehicle cost* ``cost(ctrl, veh)`` becomes on
 * :class:`SimulationCost` — tracking, effort, saturation, flexible excitation and departure of a
   closed-loop simulation of a scenario (:class:`CostWeights`);
 * :class:`LyapunovCost` — the Lyapunov-derivative criterion of the hierarchical laws over a grid of
-  conditions, with smooth penalties (:func:`LyapunovObjective`).
+  conditions, with smooth penalties (:func:`lyapunov_objective`).
 
 Everything is differentiable and vmappable over gains.
 """
@@ -33,7 +33,7 @@ __all__ = [
     "CostWeights",
     "SimulationCost",
     "LyapunovCost",
-    "LyapunovObjective",
+    "lyapunov_objective",
     "Nominal",
     "Ensemble",
 ]
@@ -91,7 +91,7 @@ class LyapunovCost(eqx.Module):
         return lyapunov_criterion(ctrl, veh, self.grid)
 
 
-def LyapunovObjective(veh: Vehicle, grid, **weights) -> Nominal:
+def lyapunov_objective(veh: Vehicle, grid, **weights) -> Nominal:
     """The penalised Lyapunov criterion (:class:`LyapunovCost`) on the plant ``veh``: an objective
     ``(ctrl, key) -> cost``; ``.report(ctrl)`` gives the hard criterion, ``.terms(ctrl)`` the parts."""
     return Nominal(LyapunovCost(grid, **weights), veh)
