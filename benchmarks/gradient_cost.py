@@ -171,11 +171,11 @@ def main(argv=None):
     if args.xla_fusion_options:
         # XLA keeps one map of backend options: the native loops' threshold and the two fusion
         # options together (as prefer_native_loops adds its flag: never over the user's own map)
-        hj._xla_flags._add_flag(f"{hj._xla_flags.SMALL_LOOP_FLAG},{FUSION_OPTIONS}")
+        hj._config._add_flag(f"{hj._config.SMALL_LOOP_FLAG},{FUSION_OPTIONS}")
     if not args.no_native_loops:
         hj.prefer_native_loops()
     if args.modes is None:
-        native = hj._xla_flags.native_loops_active()
+        native = hj._config.native_loops_active()
         args.modes = "forward,reverse-sized" if native else "forward,reverse,reverse-sized"
     if args.prefer_compile_speed and not hj.prefer_compile_speed():
         print("prefer_compile_speed() did not apply (see its warning)", flush=True)

@@ -11,6 +11,12 @@ import importlib.metadata as _metadata
 
 from . import atmosphere as atmosphere
 from . import presets as presets
+from ._config import enable_compilation_cache as enable_compilation_cache
+from ._config import enable_x64 as enable_x64
+from ._config import prefer_compile_speed as prefer_compile_speed
+from ._config import prefer_native_loops as prefer_native_loops
+from ._config import prefer_sequential_scheduler as prefer_sequential_scheduler
+from ._config import prefer_single_thread as prefer_single_thread
 from ._dynamics import AbstractSaturation as AbstractSaturation
 from ._dynamics import Forces as Forces
 from ._dynamics import HardClip as HardClip
@@ -32,8 +38,6 @@ from ._trim import trim as trim
 from ._vehicle import FIELDS as FIELDS
 from ._vehicle import Vehicle as Vehicle
 from ._vehicle import deg as deg
-from ._vehicle import enable_compilation_cache as enable_compilation_cache
-from ._vehicle import enable_x64 as enable_x64
 from ._vehicle import rad as rad
 from ._vehicle_io import VEHICLE_FORMAT_VERSION as VEHICLE_FORMAT_VERSION
 from ._vehicle_io import describe as describe
@@ -41,10 +45,6 @@ from ._vehicle_io import load_vehicle as load_vehicle
 from ._vehicle_io import save_vehicle as save_vehicle
 from ._vehicle_io import vehicle_from_dict as vehicle_from_dict
 from ._vehicle_io import vehicle_to_dict as vehicle_to_dict
-from ._xla_flags import prefer_compile_speed as prefer_compile_speed
-from ._xla_flags import prefer_native_loops as prefer_native_loops
-from ._xla_flags import prefer_sequential_scheduler as prefer_sequential_scheduler
-from ._xla_flags import prefer_single_thread as prefer_single_thread
 
 try:
     __version__ = _metadata.version("hsvjax")

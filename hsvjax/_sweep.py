@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._config import pool_size as _xla_pool_size
 from ._dynamics import AbstractSaturation, HardClip, _saturation_key, as_saturation
 from ._simulate import simulate_ensemble
 from ._sweep_store import (
@@ -86,7 +87,6 @@ from ._sweep_store import (
     _versions,
     _write_atomic,
 )
-from ._xla_flags import pool_size as _xla_pool_size
 
 # Saved variables: name -> (function of a Simulation, unit).
 

@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._config import _require_x64
+
 
 @dataclass(frozen=True)
 class FieldInfo:
@@ -135,30 +137,6 @@ def _concrete(x):
         return np.asarray(x)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError, TypeError):
         return None
-
-
-def _require_x64():
-    if not jax.config.jax_enable_x64:
-        raise RuntimeError(
-            "hsvjax needs float64 (altitude ~1e5 ft beside angles ~1e-3 rad). Call "
-            "hsvjax.enable_x64() or jax.config.update('jax_enable_x64', True) at the start of "
-            "your program, before creating any arrays."
-        )
-
-
-def enable_compilation_cache(path=None, min_compile_time: float = 1.0):
-    """Use JAX's persistent compilation cache (``path``, default ``$JAX_COMPILATION_CACHE_DIR`` or
-    ``.jax_cache`` in the working directory), so repeated runs of a script skip recompilation."""
-    import os
-
-    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache")
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time))
-
-
-def enable_x64() -> None:
-    """Switch JAX to float64. Call once at program start, before any array is created."""
-    jax.config.update("jax_enable_x64", True)
 
 
 class Vehicle(eqx.Module):

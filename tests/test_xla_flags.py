@@ -1,4 +1,4 @@
-"""The XLA settings (hsvjax/_xla_flags.py): ``import hsvjax`` changes nothing in the process; each
+"""The XLA settings (hsvjax/_config.py): ``import hsvjax`` changes nothing in the process; each
 ``prefer_*`` flag is added only on the jaxlib it was measured on, never over the user's own choice,
 and too late it warns instead of pretending."""
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import hsvjax as hj
-from hsvjax import _xla_flags as xf
+from hsvjax import _config as xf
 
 
 def test_flag_is_added_on_the_measured_jaxlib_only():

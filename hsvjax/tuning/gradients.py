@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from .. import _xla_flags
+from .. import _config
 from .objectives import SimulationCost
 from .problem import Problem
 
@@ -113,11 +113,7 @@ class Reverse(AbstractGradientMode):
         return self
 
     def prepare(self, problem):
-        if (
-            self.checkpoints is None
-            and _xla_flags.native_loops_active()
-            and _has_simulation(problem)
-        ):
+        if self.checkpoints is None and _config.native_loops_active() and _has_simulation(problem):
             warnings.warn(
                 "Reverse(checkpoints=None) under hj.prefer_native_loops(): diffrax's default "
                 "checkpoints recompute the forward pass, which native loops need not repeat bit "

@@ -1,5 +1,6 @@
-"""XLA settings for hsvjax's programs, each an explicit call made at program start (``import
-hsvjax`` changes nothing in the process): XLA's CPU scheduler without its concurrency optimisation
+"""The process settings of an hsvjax program, each an explicit call made at program start
+(``import hsvjax`` changes nothing in the process): float64 (:func:`enable_x64`), JAX's persistent
+compilation cache (:func:`enable_compilation_cache`), and the XLA settings: XLA's CPU scheduler without its concurrency optimisation
 (:func:`prefer_sequential_scheduler`, for any hsvjax program), compile-bound work
 (:func:`prefer_compile_speed`), small programs run one at a time (:func:`prefer_single_thread`) and
 solver loops compiled into one native function each (:func:`prefer_native_loops`).
@@ -11,6 +12,8 @@ from __future__ import annotations
 import importlib.metadata
 import os
 import warnings
+
+import jax
 
 FLAG = "--xla_cpu_use_fusion_emitters=false"
 # XLA's CPU scheduler, by default, orders a program for concurrency, and its runtime then runs
@@ -234,3 +237,25 @@ def prefer_sequential_scheduler(environ=None, version=None) -> bool:
     for :func:`prefer_compile_speed`.
     """
     return _add_flag_or_warn(SCHEDULER_FLAG, "prefer_sequential_scheduler", environ, version)
+
+
+def _require_x64():
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "hsvjax needs float64 (altitude ~1e5 ft beside angles ~1e-3 rad). Call "
+            "hsvjax.enable_x64() or jax.config.update('jax_enable_x64', True) at the start of "
+            "your program, before creating any arrays."
+        )
+
+
+def enable_compilation_cache(path=None, min_compile_time: float = 1.0):
+    """Use JAX's persistent compilation cache (``path``, default ``$JAX_COMPILATION_CACHE_DIR`` or
+    ``.jax_cache`` in the working directory), so repeated runs of a script skip recompilation."""
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache")
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time))
+
+
+def enable_x64() -> None:
+    """Switch JAX to float64. Call once at program start, before any array is created."""
+    jax.config.update("jax_enable_x64", True)
