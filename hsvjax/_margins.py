@@ -38,8 +38,8 @@ from ._frequency import (
     _batched,
     _state_scale,
     default_frequencies,
-    loop_at_a_time,
 )
+from ._loops import loop_at_a_time
 
 __all__ = [
     "DiskMargins",

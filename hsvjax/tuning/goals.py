@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._dynamics import AbstractSaturation, SmoothClip
-from .._frequency import feedback, loop_transfer
+from .._loops import feedback, loop_transfer
 from .._margins import (
     _one_after_another,
     loop_disk_margins,
