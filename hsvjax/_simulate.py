@@ -67,6 +67,10 @@ class SimResult(eqx.Enumeration):
         "constant, negative damping, limits out of order or a non-finite coefficient"
     )
     nan_gains = "the controller's gains or design data contain NaN"
+    non_finite_start = (
+        "the closed loop's derivative is not finite at the start (an infinite gain, reference or "
+        "plant coefficient): the run was not integrated"
+    )
 
 
 _RESULT_NAMES = (
@@ -77,6 +81,7 @@ _RESULT_NAMES = (
     "solver_failed",
     "nonphysical_vehicle",
     "nan_gains",
+    "non_finite_start",
 )
 
 
@@ -240,8 +245,17 @@ def _simulate(
     # norm are then a few array operations per step instead of a few per state leaf.
     z0, unravel = jax.flatten_util.ravel_pytree(_scale_tree(y0, scale, lambda a, s: a / s))
 
+    # A closed loop whose derivative is already non-finite at the start (an infinite gain or
+    # reference) would have the solver shrink its step until max_steps: integrate a still field
+    # instead, at the largest step, and flag the run.
+    dz0 = jax.lax.stop_gradient(
+        _scaled_vector_field(0.0, z0, veh, ctrl, scenario, saturation, scale, y0)
+    )
+    bad_start = ~jnp.all(jnp.isfinite(dz0))
+
     def term_fn(t, z, args):
-        return _scaled_vector_field(t, z, veh, ctrl, scenario, saturation, scale, y0)
+        dz = _scaled_vector_field(t, z, veh, ctrl, scenario, saturation, scale, y0)
+        return jnp.where(bad_start, jnp.zeros_like(dz), dz)
 
     def cond_fn(t, z, args, **kwargs):
         x = _scale_tree(unravel(z), scale, lambda a, s: a * s)[0]
@@ -269,6 +283,7 @@ def _simulate(
     ys = _scale_tree(jax.vmap(unravel)(sol.ys), scale, lambda a, s: a * s)
     # diffrax puts the final (t1 or event-time) save right after the last grid save it made.
     t_end = jnp.max(jnp.where(jnp.isfinite(sol.ts), sol.ts, -jnp.inf))
+    t_end = jnp.where(bad_start, 0.0, t_end)
     valid = ts <= t_end + 1e-9
     x_t, xc_t = jax.tree_util.tree_map(lambda a: a[:-1], ys)
     # Replace samples after the end of the run (diffrax fills them with inf) by NaN, explicitly.
@@ -306,6 +321,7 @@ def _simulate(
             R.where(event, R.departed, R.where(maxs, R.max_steps_reached, R.solver_failed)),
         ),
     )
+    result = R.where(tp.converged & bad_start, R.non_finite_start, result)
     # Bad inputs built inside jit/vmap (an uncertainty draw, tuned gains) skip the eager checks:
     # flag them, so they are never counted as runs.
     ctrl_nan = jnp.any(

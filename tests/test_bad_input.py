@@ -234,21 +234,22 @@ def climb():
 
 @pytest.fixture(scope="module")
 def ensemble(parker, climb):
-    k = jnp.array([[0.0, -0.1], [jnp.nan, -0.1], [0.0, -0.1], [0.0, -0.1]])
-    m = parker.m * jnp.array([1.0, 1.0, -1.0, 1.0])
-    zeta = parker.zeta * jnp.array([1.0, 1.0, 1.0, -1.0])[:, None]
+    k = jnp.array([[0.0, -0.1], [jnp.nan, -0.1], [0.0, -0.1], [0.0, -0.1], [jnp.inf, -0.1]])
+    m = parker.m * jnp.array([1.0, 1.0, -1.0, 1.0, 1.0])
+    zeta = parker.zeta * jnp.array([1.0, 1.0, 1.0, -1.0, 1.0])[:, None]
     vehicles = jax.vmap(lambda a, b: eqx.tree_at(lambda v: (v.m, v.zeta), parker, (a, b)))(m, zeta)
     return hj.simulate_ensemble(
         vehicles, _Gain(k=k), climb, controller_batched=True, max_steps=3, batch_size=4
     )
 
 
-def test_ensemble_flags_max_steps_nan_gains_and_nonphysical_plants(ensemble):
+def test_ensemble_flags_max_steps_nan_gains_nonphysical_plants_and_infinite_gains(ensemble):
     assert [int(c) for c in ensemble.result._value] == [
         CODE["max_steps_reached"],
         CODE["nan_gains"],
         CODE["nonphysical_vehicle"],
         CODE["nonphysical_vehicle"],
+        CODE["non_finite_start"],
     ]
     # and by name, member by member
     assert list(ensemble.status) == [
@@ -256,7 +257,12 @@ def test_ensemble_flags_max_steps_nan_gains_and_nonphysical_plants(ensemble):
         "nan_gains",
         "nonphysical_vehicle",
         "nonphysical_vehicle",
+        "non_finite_start",
     ]
+    # the infinite gain's run ends at its start: one valid sample, NaN after it
+    assert float(ensemble.t_end[4]) == 0.0
+    assert np.asarray(ensemble.valid[4]).tolist() == [True, False, False, False]
+    assert np.all(np.isnan(np.asarray(ensemble.x.V[4])[1:]))
 
 
 def test_run_stopped_by_max_steps_has_nan_after_its_end(ensemble, climb):
@@ -386,7 +392,8 @@ def test_damaged_or_foreign_manifest_is_refused_and_nothing_is_deleted(
 def test_folder_of_an_older_version_with_fewer_result_codes_resumes(swept, sweep_setup, tmp_path):
     path = _copy(swept, tmp_path)
     m = json.loads((path / "manifest.json").read_text())
-    old_codes = [c for c in m["result_codes"] if c not in ("nonphysical_vehicle", "nan_gains")]
+    # a version before nonphysical_vehicle, nan_gains and non_finite_start were appended
+    old_codes = m["result_codes"][: m["result_codes"].index("nonphysical_vehicle")]
     (path / "manifest.json").write_text(json.dumps(m | {"result_codes": old_codes}))
     out = _sweep(sweep_setup, path)
     assert (
