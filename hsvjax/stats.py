@@ -253,6 +253,46 @@ def _compiled(mode="reverse"):
     return _JITS[mode]
 
 
+def _gradient_mode(gradient, mode, n_inputs):
+    """(diffrax adjoint or None for diffrax's default, "forward"/"reverse") of a gradient mode of
+    :mod:`hsvjax.tuning` (or of the deprecated ``mode`` string)."""
+    import warnings
+
+    import diffrax
+
+    from .tuning.gradients import AbstractGradientMode, Forward, Reverse
+
+    if mode is not None:
+        if gradient is not None:
+            raise ValueError(
+                "ad_sensitivities: give gradient= (mode= is its old spelling), not both."
+            )
+        if mode not in ("reverse", "forward"):
+            raise ValueError(
+                f"ad_sensitivities: mode must be 'reverse' or 'forward', got {mode!r}; better, give "
+                "gradient=hj.tuning.Reverse() or hj.tuning.Forward()."
+            )
+        warnings.warn(
+            f"ad_sensitivities(mode={mode!r}) is deprecated: give gradient=hj.tuning."
+            f"{'Forward' if mode == 'forward' else 'Reverse'}().",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        gradient = Forward() if mode == "forward" else Reverse()
+    gradient = Reverse() if gradient is None else gradient
+    if not isinstance(gradient, AbstractGradientMode):
+        raise TypeError(
+            "ad_sensitivities: gradient must be hj.tuning.Reverse(), hj.tuning.Forward() or "
+            f"hj.tuning.Auto(), got {gradient!r}."
+        )
+    gradient = gradient.resolve(n_inputs)
+    if isinstance(gradient, Forward):
+        return diffrax.ForwardMode(), "forward"
+    if isinstance(gradient, Reverse) and gradient.checkpoints is not None:
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=int(gradient.checkpoints)), "reverse"
+    return None, "reverse"
+
+
 def ad_sensitivities(
     veh,
     ctrl,
@@ -265,7 +305,8 @@ def ad_sensitivities(
     rtol: float = 1e-7,
     atol: float = 1e-7,
     max_steps: int = 100_000,
-    mode: str = "reverse",
+    gradient=None,
+    mode: str | None = None,
 ) -> dict:
     """d(output)/d(input) of the closed loop at the nominal inputs of ``model`` (or ``at``, a row
     of values), by ``jax.jacrev`` through the trim and the simulation; the outputs are the sweep's
@@ -275,10 +316,13 @@ def ad_sensitivities(
     slopes. ``saturation`` as :func:`hsvjax.simulate` takes it: with ``hj.HardClip()`` (the default)
     the derivative through a saturated actuator is zero (the true derivative of that plant); pass
     ``hj.SmoothClip()`` for the smoothed plant. Raises
-    ``RuntimeError`` when the run at that point is not successful. ``mode="reverse"``
-    (``jax.jacrev`` with diffrax's checkpointed adjoint) or ``"forward"`` (``jax.jacfwd`` with
-    ``diffrax.ForwardMode``; one tangent per input). Compiling the reverse pass through a
-    closed-loop simulation is the slow part of a first call; later calls reuse it.
+    ``RuntimeError`` when the run at that point is not successful. ``gradient``: the tuner's
+    gradient modes, :class:`hsvjax.tuning.Reverse` (the default; ``jax.jacrev`` with diffrax's
+    checkpointed adjoint, ``Reverse(checkpoints=n)`` to store ``n`` steps),
+    :class:`hsvjax.tuning.Forward` (``jax.jacfwd`` with ``diffrax.ForwardMode``; one tangent per
+    input) or :class:`hsvjax.tuning.Auto` (chosen by the number of inputs). ``mode="reverse"`` /
+    ``"forward"`` is the deprecated spelling. Compiling the reverse pass through a closed-loop
+    simulation is the slow part of a first call; later calls reuse it.
     """
     import jax.numpy as jnp
     import numpy as np
@@ -288,18 +332,15 @@ def ad_sensitivities(
         if b not in _VARS:
             raise ValueError(f"ad_sensitivities: unknown output {b!r}; choose from {tuple(_VARS)}.")
     x0 = model.nominal() if at is None else jnp.asarray(at, dtype=jnp.float64)
-    if mode not in ("reverse", "forward"):
-        raise ValueError(f"ad_sensitivities: mode must be 'reverse' or 'forward', got {mode!r}.")
+    adjoint, mode = _gradient_mode(gradient, mode, int(np.size(x0)))
     opts = (
         ("saturation", as_saturation("hard" if saturation is None else saturation, "stats")),
         ("rtol", float(rtol)),
         ("atol", float(atol)),
         ("max_steps", int(max_steps)),
     )
-    if mode == "forward":
-        import diffrax
-
-        opts = opts + (("adjoint", diffrax.ForwardMode()),)
+    if adjoint is not None:
+        opts = opts + (("adjoint", adjoint),)
     f, jac = _compiled(mode)
     _, code = f(x0, veh, ctrl, scenario, model.inputs, bases, opts)
     if int(code) != 0:

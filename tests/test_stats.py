@@ -8,6 +8,7 @@ import scipy.stats
 
 import hsvjax as hj
 from hsvjax import stats
+from hsvjax import tuning as tu
 
 
 def test_summary_matches_scipy():
@@ -97,7 +98,7 @@ def test_ad_sensitivities_match_finite_differences(three):
     # forward mode compiles faster than reverse (about 40 s against 65 s here); both give the same
     # numbers (checked to 1e-9 when this test was written; the notebook uses reverse mode)
     ad = stats.ad_sensitivities(
-        three, ctrl, sc, model, outputs=("gamma_final", "alpha_final"), mode="forward"
+        three, ctrl, sc, model, outputs=("gamma_final", "alpha_final"), gradient=tu.Forward()
     )
     f, _ = stats._compiled("forward")  # the same compiled forward function ad_sensitivities used
     import diffrax
@@ -121,3 +122,23 @@ def test_ad_sensitivities_match_finite_differences(three):
         assert np.all(np.abs(ad[o]) > 0)
         # central differences of an adaptive solve (rtol 1e-7): agreement to ~1e-3 of the largest
         np.testing.assert_allclose(ad[o], fd[i], rtol=1e-3, atol=1e-4 * np.max(np.abs(fd[i])))
+
+
+def test_ad_sensitivities_take_the_tuners_gradient_modes():
+    import diffrax
+
+    assert stats._gradient_mode(None, None, 3) == (None, "reverse")
+    adj, mode = stats._gradient_mode(tu.Forward(), None, 3)
+    assert isinstance(adj, diffrax.ForwardMode) and mode == "forward"
+    adj, mode = stats._gradient_mode(tu.Reverse(checkpoints=64), None, 3)
+    assert isinstance(adj, diffrax.RecursiveCheckpointAdjoint) and adj.checkpoints == 64
+    assert stats._gradient_mode(tu.Auto(max_forward=4), None, 3)[1] == "forward"
+    assert stats._gradient_mode(tu.Auto(max_forward=4), None, 5)[1] == "reverse"
+    with pytest.warns(DeprecationWarning, match="Forward"):
+        assert stats._gradient_mode(None, "forward", 3)[1] == "forward"
+    with pytest.raises(ValueError, match="not both"):
+        stats._gradient_mode(tu.Forward(), "forward", 3)
+    with pytest.raises(ValueError, match="'reverse' or 'forward'"):
+        stats._gradient_mode(None, "backward", 3)
+    with pytest.raises(TypeError, match="hj.tuning.Reverse"):
+        stats._gradient_mode("reverse", None, 3)
