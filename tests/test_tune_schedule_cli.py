@@ -31,8 +31,13 @@ def script():
             r"--runs: unknown \['climbb'\]; choose from climb, ",
         ),
         (["--runs", ","], r"--runs: unknown \[\]"),
-        (["--steps", "0"], r"--steps: must be positive, got 0"),
-        (["--worst-run-power", "-1"], r"--worst-run-power: must be positive"),
+        (["--steps", "0"], r"--steps: '0': give numbers >= 1"),
+        (["--steps", "100,x"], r"--steps: '100,x': give int numbers"),
+        (["--worst-run-power", "4,0.5"], r"--worst-run-power: '4,0.5': give numbers >= 1.0"),
+        (
+            ["--steps", "1,2", "--worst-run-power", "4,8,16"],
+            r"--steps has 2 legs and --worst-run-power 3",
+        ),
         (["--train-climb", "nan"], r"--train-climb: must be positive, got nan"),
         (["--linear-steps", "-2"], r"--linear-steps must be >= 0"),
     ],
@@ -52,3 +57,17 @@ def test_run_names_are_the_envelope_runs(script, parker):
     runs = tu.envelope_runs(parker, climb_duration=10.0, gamma_duration=1.0, speed_duration=1.0)
     assert tuple(runs) == script.RUN_NAMES
     assert isinstance(runs["climb"], hj.scenarios.Scenario)
+
+
+def test_legs_broadcast_and_the_power_is_an_array(script):
+    args = script.parse_args(["--steps", "150,100", "--worst-run-power", "4"])
+    assert args.steps == (150, 100) and args.worst_run_power == (4.0, 4.0)
+    args = script.parse_args(["--worst-run-power", "4,8"])
+    assert args.steps == (150, 150)
+    # the legs change the objective's exponent only: an array leaf, not a compile-time constant
+    import equinox as eqx
+
+    a, b = tu.PowerMean(4.0), tu.PowerMean(8.0)
+    assert eqx.tree_equal(
+        eqx.filter(a, eqx.is_array, inverse=True), eqx.filter(b, eqx.is_array, inverse=True)
+    )

@@ -20,8 +20,10 @@ flight-path and 100 ft/s speed steps at Mach 8, 9 and 10) on a training ensemble
 on mass, inertia and the main aerodynamic coefficients), smooth saturation (``--sharpness``), a penalty on commands
 beyond the operating limits, the departure barrier, and each run's error normalised by the starting
 schedule's (``hj.tuning.envelope_objective``), the runs' costs aggregated by their power mean of
-exponent ``--worst-run-power`` (4: the runs the schedule helps least weigh most). Reverse-mode gradients with checkpoints sized to the
-runs. The climb is trained on its first ``--train-climb`` seconds. The training ensemble is the one
+exponent ``--worst-run-power``: the runs the schedule helps least weigh most. By default two legs, a
+continuation: 150 steps at exponent 4, then 100 at exponent 8 from the best of the first (the
+exponent is an array, so both legs run one compiled gradient). Reverse-mode gradients with
+checkpoints sized to the runs. The climb is trained on its first ``--train-climb`` seconds. The training ensemble is the one
 of seed 0 of ``tuning/compare_optimizers.py --objective simulation`` (``--seed``), so the script
 shares its compiled programs (persistent compilation cache) and its objective.
 
@@ -62,7 +64,14 @@ def parse_args(argv=None):
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     pos = lambda typ: lambda s: _positive(s, typ)
-    p.add_argument("--steps", type=pos(int), default=150, help="Adam steps through the simulations")
+    p.add_argument(
+        "--steps",
+        type=_list(int, 1),
+        default=(150, 100),
+        help="Adam steps through the simulations; a comma-separated list gives one leg per entry "
+        "(a continuation, each leg starting from the best of the one before, with "
+        "--worst-run-power's entry of the same place)",
+    )
     p.add_argument(
         "--fixed-anti-windup",
         dest="tune_anti_windup",
@@ -81,10 +90,12 @@ def parse_args(argv=None):
     )
     p.add_argument(
         "--worst-run-power",
-        type=pos(float),
-        default=4.0,
+        type=_list(float, 1.0),
+        default=(4.0, 8.0),
         help="the runs' costs (each a ratio to the start's) are aggregated by their power mean "
-        "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more",
+        "with this exponent (hj.tuning.PowerMean): 1 the mean, larger weighs the worst run more; "
+        "a comma-separated list, one per leg of --steps (the exponent is an array: the legs share "
+        "one compiled gradient)",
     )
     p.add_argument(
         "--sharpness",
@@ -112,6 +123,16 @@ def parse_args(argv=None):
     p.add_argument("--small", action="store_true", help="a quick look: short runs, few steps")
     p.add_argument("--out", default="out/tune_schedule", help="output folder")
     args = p.parse_args(argv)
+    if len(args.steps) != len(args.worst_run_power):
+        if len(args.worst_run_power) == 1:
+            args.worst_run_power = args.worst_run_power * len(args.steps)
+        elif len(args.steps) == 1:
+            args.steps = args.steps * len(args.worst_run_power)
+        else:
+            p.error(
+                f"--steps has {len(args.steps)} legs and --worst-run-power {len(args.worst_run_power)}"
+                "; give as many of each (or one of either)"
+            )
     if args.linear_steps < 0:
         p.error(f"--linear-steps must be >= 0, got {args.linear_steps}")
     if args.runs is not None:
@@ -119,6 +140,23 @@ def parse_args(argv=None):
         if bad or not args.runs:
             p.error(f"--runs: unknown {bad}; choose from {', '.join(RUN_NAMES)}")
     return args
+
+
+def _list(typ, least):
+    """An argparse type: a comma-separated list of numbers >= ``least``, as a tuple."""
+
+    def parse(text):
+        try:
+            vals = tuple(typ(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: give {typ.__name__} numbers, comma-separated"
+            ) from None
+        if not vals or any(not (v >= least) for v in vals):
+            raise argparse.ArgumentTypeError(f"{text!r}: give numbers >= {least}, comma-separated")
+        return vals
+
+    return parse
 
 
 def _positive(s, typ):
@@ -158,7 +196,8 @@ def main(argv=None):
             veh, points=tu.ENVELOPE_POINTS[1:], climb_duration=60.0, speed_duration=20.0
         )
         train_runs = runs
-        args.steps, args.linear_steps = min(args.steps, 6), min(args.linear_steps, 10)
+        args.steps = tuple(min(n, 6) for n in args.steps)
+        args.linear_steps = min(args.linear_steps, 10)
     else:
         runs = tu.envelope_runs(veh)
         train_runs = tu.envelope_runs(veh, climb_duration=args.train_climb)
@@ -189,7 +228,7 @@ def main(argv=None):
         train_runs,
         train,
         scales=scales,
-        over_runs=tu.PowerMean(args.worst_run_power),
+        over_runs=tu.PowerMean(args.worst_run_power[0]),
         saturation=clip,
     )
     prob = tu.Problem(space, start, obj)
@@ -242,10 +281,22 @@ def main(argv=None):
         params = space.params({**space.initial, **_read_gains(args.init, space.names)})
         print(f"stage 2 starts from {args.init}", flush=True)
 
-    # stage 2: through the simulations
+    # stage 2: through the simulations, one leg per (power, steps)
     t = time.perf_counter()
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
-    res = tu.optimize(prob, opt, steps=args.steps, params=params, patience=10**6, gradient=gradient)
+    legs = []
+    for k, (power, n) in enumerate(zip(args.worst_run_power, args.steps)):
+        leg_prob = prob if k == 0 else tu.Problem(space, start, _with_power(obj, power))
+        res = tu.optimize(leg_prob, opt, steps=n, params=params, patience=10**6, gradient=gradient)
+        params = space.params(res.gains)
+        legs.append(res)
+        if len(args.steps) > 1:
+            print(
+                f"  leg {k + 1}: power mean p = {power:g}, {n} steps: cost {res.initial_cost:.4f} "
+                f"-> {res.cost:.4f}",
+                flush=True,
+            )
+    res = _joined(legs)
     wall2 = time.perf_counter() - t
     print(
         f"stage 2 (simulation, Adam): cost {res.initial_cost:.4f} -> {res.cost:.4f} in "
@@ -276,7 +327,7 @@ def main(argv=None):
     out = dict(
         options={k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
         n_params=n_par,
-        steps=args.steps,
+        steps=sum(args.steps),
         ratio=ratio,
         t_eval=t_eval,
         stage1=stage1,
@@ -285,6 +336,10 @@ def main(argv=None):
             initial=res.initial_cost,
             best=res.cost,
             evaluations=res.n_evals * ratio,
+            legs=[
+                dict(power=p_, steps=n_, initial=r.initial_cost, best=r.cost)
+                for p_, n_, r in zip(args.worst_run_power, args.steps, legs)
+            ],
         ),
         scales=scales,
         validation={k: v.as_dict() for k, v in val.items()},
@@ -298,6 +353,40 @@ def main(argv=None):
         "history.csv, validation.json, convergence.png, validation.png"
     )
     return 0
+
+
+def _with_power(obj, power):
+    """The envelope objective ``obj`` with its runs aggregated by the power mean ``power``."""
+    import equinox as eqx
+
+    from hsvjax import tuning as tu
+
+    return eqx.tree_at(lambda o: o.over_runs, obj, tu.PowerMean(power))
+
+
+def _joined(legs):
+    """One result of the continuation's legs: the last leg's best, the first leg's start, the
+    histories end to end (each leg's costs at its own power mean), the evaluations summed."""
+    import dataclasses
+
+    from hsvjax import tuning as tu
+
+    last = legs[-1]
+    history = tu.History(
+        **{
+            f.name: sum((getattr(r.history, f.name) for r in legs), [])
+            for f in dataclasses.fields(tu.History)
+        }
+    )
+    return dataclasses.replace(
+        last,
+        initial_cost=legs[0].initial_cost,
+        initial_gains_cost=legs[0].initial_gains_cost,
+        history=history,
+        n_evals=sum(r.n_evals for r in legs),
+        wall=sum(r.wall for r in legs),
+        n_bad_gradients=sum(r.n_bad_gradients for r in legs),
+    )
 
 
 def _read_gains(path, names):
@@ -330,7 +419,7 @@ def _plots(out, res, val, runs):
 
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(res.history.cost, lw=1, label="cost")
-    ax.plot(res.history.best_cost, lw=1.5, label="best so far")
+    ax.plot(res.history.best_cost, lw=1.5, label="best so far (of its leg)")
     ax.set_xlabel("Adam step (through the simulations)")
     ax.set_ylabel("training objective")
     ax.grid(alpha=0.3)

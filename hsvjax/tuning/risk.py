@@ -56,13 +56,19 @@ class PowerMean(AbstractRisk):
     costs that are ratios to a reference (e.g. each envelope run's error over the starting
     schedule's), ``p`` of 3-5 makes an optimiser improve the runs it helps least instead of
     trading them for large gains elsewhere. Costs must be >= 0 (a negative one is an error in
-    the cost, and makes the result NaN)."""
+    the cost, and makes the result NaN). ``p`` is an array, not a compile-time constant: an
+    objective whose ``p`` changes (a continuation from the mean towards the worst run) runs the
+    same compiled gradient."""
 
-    p: float = eqx.field(static=True, default=4.0)
+    p: jax.Array = eqx.field(default=4.0, converter=lambda x: jnp.asarray(x, dtype=float))
 
     def __check_init__(self):
-        if not (self.p >= 1.0):
-            raise ValueError(f"PowerMean: p must be >= 1 (1 is the mean), got {self.p}.")
+        try:
+            p = float(self.p)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            return  # traced: not read here
+        if not (p >= 1.0):
+            raise ValueError(f"PowerMean: p must be >= 1 (1 is the mean), got {p}.")
 
     def __call__(self, costs):
         c = jnp.asarray(costs)
