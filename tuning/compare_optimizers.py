@@ -711,7 +711,16 @@ def simulation_table(results):
         "budget to reach random search's validated @100 % | wall (s) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    med = statistics.median
+
+    def med(values):
+        # a warm-started method has no gains of its own before its warm start's charge is spent:
+        # NaN there, counted as the worst (infinite) in the median
+        vals = [math.inf if math.isnan(v) else v for v in values]
+        return statistics.median(vals)
+
+    def num(v):
+        return f"{v:.4f}" if math.isfinite(v) else "(warm start)"
+
     for r in results:
         present = [m for m in SIM_METHODS if m in r["runs"][0]["methods"]]
 
@@ -737,9 +746,10 @@ def simulation_table(results):
             gain = [t["last_fifth_gain"] for t in ms if t["last_fifth_gain"] is not None]
             lines.append(
                 f"| {r['n_params']} | {SIM_LABELS[m]} | "
-                f"{med(t['fractions']['0.1']['train'] for t in ms):.4f} / {med(t['fractions']['1.0']['train'] for t in ms):.4f} | "
-                f"{med(t['fractions']['0.2']['validated'] for t in ms):.4f} | "
-                f"{med(t['fractions']['1.0']['validated'] for t in ms):.4f} | "
+                f"{num(med(t['fractions']['0.1']['train'] for t in ms))} / "
+                f"{num(med(t['fractions']['1.0']['train'] for t in ms))} | "
+                f"{num(med(t['fractions']['0.2']['validated'] for t in ms))} | "
+                f"{num(med(t['fractions']['1.0']['validated'] for t in ms))} | "
                 f"{100 * med(gain):.1f} % | {need[0]} | {need[1]} | {med(t['wall'] for t in ms):.0f} |"
             )
         lines.append(
