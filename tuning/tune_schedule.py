@@ -196,7 +196,7 @@ def main(argv=None):
             veh, points=tu.ENVELOPE_POINTS[1:], climb_duration=60.0, speed_duration=20.0
         )
         train_runs = runs
-        args.steps = tuple(min(n, 6) for n in args.steps)
+        args.steps = tuple(min(n, 3) for n in args.steps)
         args.linear_steps = min(args.linear_steps, 10)
     else:
         runs = tu.envelope_runs(veh)
