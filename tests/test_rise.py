@@ -19,7 +19,7 @@ from jax.flatten_util import ravel_pytree
 import hsvjax as hj
 from hsvjax import thermoelastic as te
 from hsvjax._simulate import closed_loop_rhs, plant_at
-from hsvjax.controllers import RISE, RISEGains, RISEState, SmoothRISE
+from hsvjax.controllers import RISE, RISEGains, RISEState, Sign, Tanh
 from hsvjax.references import Reference
 
 # Wilcox et al. 2010 Table 1 (values used as rad/s), profiles 900/500 ... 500/100 F.
@@ -233,8 +233,15 @@ def test_bad_inputs(design, three):
     tp_ganged = hj.trim(three, scen.condition)
     with pytest.raises(ValueError, match="independent input"):
         RISE.design(three, tp_ganged)
-    with pytest.raises(ValueError, match="positive"):
-        SmoothRISE.from_rise(ctrl, eps=[1e-2, 0.0, 1e-4])
+    with pytest.raises(ValueError, match="Tanh: eps must be positive"):
+        ctrl.smooth(eps=[1e-2, 0.0, 1e-4])
+    with pytest.raises(TypeError, match=r"Sign\(\) or Tanh"):
+        dataclasses.replace(ctrl, switching="tanh")
+    # the deprecated spelling builds the same controller, and says what to use
+    with pytest.warns(DeprecationWarning, match="switching=hsvjax.controllers.Tanh"):
+        old = hj.controllers.SmoothRISE.from_rise(ctrl, EPS)
+    assert eqx.tree_equal(old, ctrl.smooth(EPS))
+    assert isinstance(ctrl.switching, Sign) and isinstance(old.switching, Tanh)
     with pytest.raises(ValueError, match="3 diagonal entries"):
         RISEGains(
             alpha=jnp.asarray(1.0),
@@ -289,7 +296,7 @@ DT = 2e-3
 def short_case(design):
     three, scen, _, ctrl, _ = design
     s = scen.with_duration(SHORT, 16)
-    smooth = SmoothRISE.from_rise(ctrl, EPS)
+    smooth = ctrl.smooth(EPS)
     kw = dict(stepsize_controller=diffrax.ConstantStepSize(), max_step=DT, max_steps=400)
     return three, s, ctrl, smooth, kw
 

@@ -41,10 +41,12 @@ from .output_feedback import stability_conditions as stability_conditions
 from .output_feedback import with_gains as with_gains
 from .rise import RISE as RISE
 from .rise import WILCOX2010_B0 as WILCOX2010_B0
+from .rise import AbstractSwitch as AbstractSwitch
 from .rise import RISEDesign as RISEDesign
 from .rise import RISEGains as RISEGains
 from .rise import RISEState as RISEState
-from .rise import SmoothRISE as SmoothRISE
+from .rise import Sign as Sign
+from .rise import Tanh as Tanh
 from .rise import printed_b0 as printed_b0
 from .scheduled import AbstractInterpolation as AbstractInterpolation
 from .scheduled import AbstractScheduling as AbstractScheduling
@@ -54,3 +56,12 @@ from .scheduled import MachQbar as MachQbar
 from .scheduled import NormalizedRBF as NormalizedRBF
 from .scheduled import ScheduledHierarchical as ScheduledHierarchical
 from .scheduled import ScheduledLQI as ScheduledLQI
+
+
+def __getattr__(name):
+    # deprecated spellings, kept for one release
+    if name == "SmoothRISE":
+        from . import rise
+
+        return rise.__getattr__(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -36,8 +36,9 @@ Implementation choices (not in the paper, written down here):
   at its trim value in steady state and the pitch-rate manoeuvres come from the flight-path
   commands. ``y_m = y_trim + C_m x_m``, ``y_m' = C_m x_m'``.
 
-Two final classes: :class:`RISE` (the paper's sgn) and :class:`SmoothRISE` (``tanh(r / eps)``, for
-gradient-based tuning; ``eps`` per channel in the units of r). Integrating the sgn law: ``nu'`` jumps
+One class, :class:`RISE`, with its switching function as a strategy object, as diffrax takes its
+solver: ``RISE(..., switching=Sign())`` (the paper's sgn, the default) or ``switching=Tanh(eps)``
+(``tanh(r / eps)``, for gradient-based tuning; ``eps`` per channel in the units of r). Integrating the sgn law: ``nu'`` jumps
 where a component of r changes sign, so an error-controlled step-size controller shrinks its step at
 each crossing; see the notebook ``notebooks/thermoelastic_rise.ipynb`` for the step counts of a PID
 controller with a minimum step and for the comparison with a fixed small step.
@@ -175,25 +176,109 @@ class RISEDesign(eqx.Module):
         return np.linalg.eigvals(np.asarray(self.Am))
 
 
-class AbstractRISE(Controller):
-    """The law of Wilcox et al. 2010 (module docstring); the final classes choose the switching
-    function of ``r``. Array fields: ``gains`` (:class:`RISEGains`), the reference model ``Am``,
-    ``Bm``, ``Cm``, ``CB0_inv`` = (C B0)^-1, ``y_trim`` (V, alpha, Q), ``u_trim``
-    (delta_e, delta_c, Phi), ``command_trim`` (V0, gamma0) and ``tau`` (s, dirty derivative)."""
-
-    gains: eqx.AbstractVar[RISEGains]
-    Am: eqx.AbstractVar[jax.Array]
-    Bm: eqx.AbstractVar[jax.Array]
-    Cm: eqx.AbstractVar[jax.Array]
-    CB0_inv: eqx.AbstractVar[jax.Array]
-    y_trim: eqx.AbstractVar[jax.Array]
-    u_trim: eqx.AbstractVar[jax.Array]
-    command_trim: eqx.AbstractVar[jax.Array]
-    tau: eqx.AbstractVar[jax.Array]
+class AbstractSwitch(eqx.Module):
+    """The switching function of :class:`RISE`, applied to each component of ``r``: :class:`Sign`
+    or :class:`Tanh` (subclass it with ``__call__`` for another)."""
 
     @abc.abstractmethod
+    def __call__(self, r):
+        """The switching function of ``r`` (3,)."""
+
+
+class Sign(AbstractSwitch):
+    """``sgn(r)``: Wilcox et al. 2010's law as printed (its vector field jumps where a component of
+    r changes sign; no useful derivative for tuning)."""
+
+    def __call__(self, r):
+        return jnp.sign(r)
+
+
+class Tanh(AbstractSwitch):
+    """``tanh(r / eps)``: a smooth vector field for gradient-based tuning. ``eps`` (3,) is in the
+    units of r (ft/s^2, rad/s, rad/s^2); as eps -> 0 it approaches :class:`Sign`."""
+
+    eps: jax.Array
+
+    def __init__(self, eps):
+        self.eps = jnp.broadcast_to(jnp.asarray(eps, dtype=float), (3,))
+
+    def __check_init__(self):
+        try:
+            e = np.asarray(self.eps)
+        except (
+            jax.errors.TracerArrayConversionError,
+            jax.errors.ConcretizationTypeError,
+            TypeError,
+        ):
+            e = None  # traced (inside jit/vmap): checked where it was built
+        if e is not None and np.any(e <= 0):
+            raise ValueError(f"Tanh: eps must be positive (units of r); got {e}.")
+
+    def __call__(self, r):
+        return jnp.tanh(r / self.eps)
+
+
+class RISE(Controller):
+    """The law of Wilcox et al. 2010 (module docstring). Build with :meth:`design`. Array fields:
+    ``gains`` (:class:`RISEGains`), the reference model ``Am``, ``Bm``, ``Cm``, ``CB0_inv`` =
+    (C B0)^-1, ``y_trim`` (V, alpha, Q), ``u_trim`` (delta_e, delta_c, Phi), ``command_trim`` (V0,
+    gamma0) and ``tau`` (s, the time constant of the dirty derivative of e); ``switching`` the
+    switching function (:class:`Sign`, the default, or :class:`Tanh`)."""
+
+    gains: RISEGains
+    Am: jax.Array
+    Bm: jax.Array
+    Cm: jax.Array
+    CB0_inv: jax.Array
+    y_trim: jax.Array
+    u_trim: jax.Array
+    command_trim: jax.Array
+    tau: jax.Array
+    switching: AbstractSwitch = Sign()
+
+    def __check_init__(self):
+        _check(self)
+        if not isinstance(self.switching, AbstractSwitch):
+            raise TypeError(
+                f"RISE: switching must be hsvjax.controllers.Sign() or Tanh(eps), got "
+                f"{self.switching!r}."
+            )
+
     def switch(self, r):
-        """The switching function applied to each component of r (sgn or its smooth version)."""
+        """The switching function applied to each component of r."""
+        return self.switching(r)
+
+    @classmethod
+    def design(
+        cls,
+        veh,
+        tp,
+        *,
+        gains: RISEGains | None = None,
+        tau: float = 0.01,
+        switching: AbstractSwitch | None = None,
+        Q=None,
+        R=None,
+        B0=None,
+        return_design: bool = False,
+    ):
+        """The controller for ``veh`` at the trim point ``tp`` (see :func:`design`; ``B0=
+        "wilcox2010"`` puts the paper's printed input matrix in the law); ``gains`` default
+        :meth:`RISEGains.wilcox2010` (Wilcox et al. 2010 eq. 48); ``switching`` default
+        :class:`Sign`."""
+        arrays, d = design(veh, tp, Q=Q, R=R, B0=B0)
+        ctrl = cls(
+            gains=RISEGains.wilcox2010() if gains is None else gains,
+            tau=jnp.asarray(tau, dtype=float),
+            switching=Sign() if switching is None else switching,
+            **arrays,
+        )
+        return (ctrl, d) if return_design else ctrl
+
+    def smooth(self, eps) -> RISE:
+        """This controller with ``Tanh(eps)`` in place of its switching function (same gains and
+        design): the variant for gradient-based tuning."""
+        return eqx.tree_at(lambda c: c.switching, self, Tanh(eps))
 
     # ------------------------------------------------------------------ pieces of the law
     def command(self, r):
@@ -365,124 +450,28 @@ def _check(ctrl):
             )
 
 
-class RISE(AbstractRISE):
-    """Wilcox et al. 2010's law with the signum function (module docstring). Build with
-    :meth:`design`; ``tau`` (s) is the time constant of the dirty derivative of e."""
+class _SmoothRISE:
+    """Deprecated: ``RISE(..., switching=Tanh(eps))``; kept for one release."""
 
-    gains: RISEGains
-    Am: jax.Array
-    Bm: jax.Array
-    Cm: jax.Array
-    CB0_inv: jax.Array
-    y_trim: jax.Array
-    u_trim: jax.Array
-    command_trim: jax.Array
-    tau: jax.Array
+    @staticmethod
+    def design(veh, tp, *, eps, **kwargs):
+        return RISE.design(veh, tp, switching=Tanh(eps), **kwargs)
 
-    def __check_init__(self):
-        _check(self)
+    @staticmethod
+    def from_rise(ctrl: RISE, eps) -> RISE:
+        return ctrl.smooth(eps)
 
-    def switch(self, r):
-        return jnp.sign(r)
 
-    @classmethod
-    def design(
-        cls,
-        veh,
-        tp,
-        *,
-        gains: RISEGains | None = None,
-        tau: float = 0.01,
-        Q=None,
-        R=None,
-        B0=None,
-        return_design: bool = False,
-    ):
-        """The controller for ``veh`` at the trim point ``tp`` (see :func:`design`; ``B0=
-        "wilcox2010"`` puts the paper's printed input matrix in the law); ``gains`` default
-        :meth:`RISEGains.wilcox2010` (Wilcox et al. 2010 eq. 48)."""
-        arrays, d = design(veh, tp, Q=Q, R=R, B0=B0)
-        ctrl = cls(
-            gains=RISEGains.wilcox2010() if gains is None else gains,
-            tau=jnp.asarray(tau, dtype=float),
-            **arrays,
+def __getattr__(name):
+    # deprecated spellings, kept for one release
+    if name == "SmoothRISE":
+        import warnings
+
+        warnings.warn(
+            "hsvjax.controllers.SmoothRISE is deprecated: use RISE.design(..., "
+            "switching=hsvjax.controllers.Tanh(eps)) or rise.smooth(eps).",
+            DeprecationWarning,
+            stacklevel=2,
         )
-        return (ctrl, d) if return_design else ctrl
-
-
-class SmoothRISE(AbstractRISE):
-    """The same law with ``tanh(r / eps)`` in place of sgn(r): a smooth vector field for
-    gradient-based tuning. ``eps`` (3,) is in the units of r (ft/s^2, rad/s, rad/s^2); as eps -> 0
-    it approaches :class:`RISE`. Build with :meth:`design` or :meth:`from_rise`."""
-
-    gains: RISEGains
-    Am: jax.Array
-    Bm: jax.Array
-    Cm: jax.Array
-    CB0_inv: jax.Array
-    y_trim: jax.Array
-    u_trim: jax.Array
-    command_trim: jax.Array
-    tau: jax.Array
-    eps: jax.Array
-
-    def __check_init__(self):
-        _check(self)
-        if jnp.shape(self.eps)[-1:] != (3,):
-            raise ValueError(
-                f"SmoothRISE.eps needs 3 entries (V, alpha, Q channels of r); got "
-                f"shape {jnp.shape(self.eps)}."
-            )
-        try:
-            e = np.asarray(self.eps)
-        except (
-            jax.errors.TracerArrayConversionError,
-            jax.errors.ConcretizationTypeError,
-            TypeError,
-        ):
-            e = None  # traced (inside jit/vmap): checked where it was built
-        if e is not None and np.any(e <= 0):
-            raise ValueError(f"SmoothRISE.eps must be positive; got {e}.")
-
-    def switch(self, r):
-        return jnp.tanh(r / self.eps)
-
-    @classmethod
-    def design(
-        cls,
-        veh,
-        tp,
-        *,
-        eps,
-        gains: RISEGains | None = None,
-        tau: float = 0.01,
-        Q=None,
-        R=None,
-        B0=None,
-        return_design: bool = False,
-    ):
-        """As :meth:`RISE.design`, with the smoothing width ``eps`` (3,)."""
-        arrays, d = design(veh, tp, Q=Q, R=R, B0=B0)
-        ctrl = cls(
-            gains=RISEGains.wilcox2010() if gains is None else gains,
-            tau=jnp.asarray(tau, dtype=float),
-            eps=jnp.broadcast_to(jnp.asarray(eps, dtype=float), (3,)),
-            **arrays,
-        )
-        return (ctrl, d) if return_design else ctrl
-
-    @classmethod
-    def from_rise(cls, ctrl: RISE, eps) -> SmoothRISE:
-        """The smooth version of a :class:`RISE` controller (same gains and design)."""
-        return cls(
-            gains=ctrl.gains,
-            Am=ctrl.Am,
-            Bm=ctrl.Bm,
-            Cm=ctrl.Cm,
-            CB0_inv=ctrl.CB0_inv,
-            y_trim=ctrl.y_trim,
-            u_trim=ctrl.u_trim,
-            command_trim=ctrl.command_trim,
-            tau=ctrl.tau,
-            eps=jnp.broadcast_to(jnp.asarray(eps, dtype=float), (3,)),
-        )
+        return _SmoothRISE
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

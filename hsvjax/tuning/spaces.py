@@ -279,8 +279,8 @@ RISE_BOUNDS = dict(
 def rise_space(ctrl, *, bounds: dict | None = None, free=None) -> GainSpace:
     """The gains ``alpha``, ``k_s``, ``k_u``, ``k_beta``, ``k_gamma`` of a RISE controller as a
     :class:`hsvjax.tuning.GainSpace`, held as log10 of the gains within ``bounds`` (default
-    :data:`RISE_BOUNDS`). Use it with :class:`hsvjax.controllers.SmoothRISE`: the sgn of
-    :class:`hsvjax.controllers.RISE` has no useful derivative. The design (reference model, B0) is
+    :data:`RISE_BOUNDS`). Use it with :class:`hsvjax.controllers.RISE` with ``switching=Tanh(eps)`` (``rise.smooth(eps)``): the
+    default ``Sign()`` has no useful derivative. The design (reference model, B0) is
     kept; only the gains move."""
     if bounds is not None:
         _check_names(bounds, tuple(RISE_BOUNDS), "bound", "rise_space")
