@@ -87,6 +87,7 @@ from ._sweep_store import (
     _versions,
     _write_atomic,
 )
+from .uncertainty.samplers import AbstractQuasiRandom, AbstractSampler, MonteCarlo
 
 # Saved variables: name -> (function of a Simulation, unit).
 
@@ -95,8 +96,16 @@ from ._sweep_store import (
 
 
 @eqx.filter_jit
-def _sample_rows(model, key_data, indices):
+def _sample_rows_mc(model, key_data, indices):
     return model.sample_batch(jax.random.wrap_key_data(key_data), indices)
+
+
+def _sample_rows(model, key_data, indices, n, sampler):
+    """Rows ``indices`` of the sweep's table (those ``>= n`` pad the last chunk: any row)."""
+    if sampler is None or isinstance(sampler, MonteCarlo):
+        return _sample_rows_mc(model, key_data, indices)
+    key = jax.random.wrap_key_data(jnp.asarray(key_data, dtype=jnp.uint32))
+    return model.sample_batch(key, jnp.minimum(indices, n - 1), n=n, sampler=sampler)
 
 
 def _simulate_rows(veh, ctrl, scenario, model, values, opts, traj):
@@ -121,13 +130,13 @@ def _simulate_inputs(veh, ctrl, scenario, inputs, values, opts, traj):
     return out
 
 
-def _compute_chunk(veh, ctrl, scenario, model, key_data, n, chunk_size, chunk, opts, traj):
+def _compute_chunk(veh, ctrl, scenario, model, key_data, n, chunk_size, sampler, chunk, opts, traj):
     """Samples ``chunk * chunk_size ...`` (the last chunk is padded with indices >= n, computed and
     dropped, so every chunk has the same shape and reuses one compiled program)."""
     start = chunk * chunk_size
     m = min(chunk_size, n - start)
     indices = jnp.arange(start, start + chunk_size)
-    values = _sample_rows(model, jnp.asarray(key_data, dtype=jnp.uint32), indices)
+    values = _sample_rows(model, jnp.asarray(key_data, dtype=jnp.uint32), indices, n, sampler)
     out = _simulate_rows(veh, ctrl, scenario, model, values, opts, traj)
     out = {k: np.asarray(v)[:m] for k, v in out.items()}
     out["index"] = np.arange(start, start + m)
@@ -164,12 +173,14 @@ def _dask_task(payload: bytes, chunk: int, cache_dir, expect=None):
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    veh, ctrl, scenario, model, key_data, n, chunk_size, opts, traj = pickle.loads(payload)
+    veh, ctrl, scenario, model, key_data, n, chunk_size, sampler, opts, traj = pickle.loads(payload)
     to_jax = lambda t: jax.tree_util.tree_map(
         lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, t
     )
     veh, ctrl, scenario, model = to_jax((veh, ctrl, scenario, model))
-    return _compute_chunk(veh, ctrl, scenario, model, key_data, n, chunk_size, chunk, opts, traj)
+    return _compute_chunk(
+        veh, ctrl, scenario, model, key_data, n, chunk_size, sampler, chunk, opts, traj
+    )
 
 
 # ---- the driver ---------------------------------------------------------------------------------
@@ -184,6 +195,7 @@ def sweep(
     n: int,
     key,
     path,
+    sampler: AbstractSampler | None = None,
     chunk_size: int = 256,
     batch_size: int | None = None,
     client=None,
@@ -205,6 +217,9 @@ def sweep(
         ctrl: a controller, e.g. ``hj.controllers.Hierarchical.new(veh)``.
         scenario: a :class:`hsvjax.scenarios.Scenario` (e.g. ``hj.scenarios.get("fpa_step")``).
         model: an :class:`hsvjax.uncertainty.Model` (e.g. ``hj.uncertainty.table_5_1("2%")``).
+        sampler: how the sample table is drawn (:mod:`hsvjax.uncertainty.samplers`): default
+            ``MonteCarlo()``; ``Sobol()`` or ``LatinHypercube()`` for quasi-random rows (row ``i``
+            from ``(key, i, n)``; the manifest records the sampler).
         n: number of samples. key: a ``jax.random.key`` (or raw uint32 key data); sample ``i`` is
             drawn from ``(key, i)`` alone.
         path: the results folder (created). An existing folder is resumed when its manifest
@@ -244,6 +259,14 @@ def sweep(
     if bad:
         raise ValueError(f"sweep: unknown trajectory variables {bad}; choose from {VARIABLES}.")
     model.check(veh)  # an input past the end of the vehicle's arrays: refused before any work
+    if sampler is not None and not isinstance(sampler, AbstractSampler):
+        raise TypeError(
+            "sweep: sampler must be hj.uncertainty.MonteCarlo(), Sobol() or LatinHypercube(), got "
+            f"{sampler!r}."
+        )
+    if isinstance(sampler, AbstractQuasiRandom):
+        for p in model.inputs:  # an input without an inverse CDF: refused before any work
+            p.from_unit(jnp.full(len(p.names), 0.5))
     batch_size = int(batch_size or min(chunk_size, 256))
     opts = dict(
         batch_size=batch_size,
@@ -260,12 +283,14 @@ def sweep(
     )
     path = pathlib.Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    manifest = _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj)
+    manifest = _manifest(
+        veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj, sampler
+    )
     with _FolderLock(path):
         _run_sweep(
             path,
             manifest,
-            (veh, ctrl, scenario, model, key_data, n, chunk_size),
+            (veh, ctrl, scenario, model, key_data, n, chunk_size, sampler),
             opts,
             traj,
             client,
@@ -323,7 +348,7 @@ def _run_local(compute, todo, threads, done):
 
 def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, overwrite, threads):
     """The body of :func:`sweep`, run while holding the folder's lock."""
-    veh, ctrl, scenario, model, key_data, n, chunk_size = args
+    veh, ctrl, scenario, model, key_data, n, chunk_size, sampler = args
     mpath = path / "manifest.json"
     n_chunks = manifest["n_chunks"]
     if overwrite and os.path.lexists(mpath):
@@ -410,7 +435,8 @@ def _run_sweep(path, manifest, args, opts, traj, client, max_chunks, progress, o
             from distributed import as_completed
 
             payload = pickle.dumps(
-                _numpy_tree((veh, ctrl, scenario, model)) + (key_data, n, chunk_size, opts, traj)
+                _numpy_tree((veh, ctrl, scenario, model))
+                + (key_data, n, chunk_size, sampler, opts, traj)
             )
             cache_dir = jax.config.jax_compilation_cache_dir
             expect = (manifest["versions"], manifest["code"]["hsvjax"])

@@ -238,7 +238,10 @@ IDENTITY = (
 
 
 def _identity(manifest) -> dict:
-    return {k: manifest.get(k) for k in IDENTITY}
+    ident = {k: manifest.get(k) for k in IDENTITY}
+    if "sampler" in manifest:  # a quasi-random table (Monte Carlo sweeps record none)
+        ident["sampler"] = manifest["sampler"]
+    return ident
 
 
 def _sweep_fingerprint(identity) -> str:
@@ -253,7 +256,9 @@ def _key_data(key):
     return np.asarray(key, dtype=np.uint32), "raw uint32 key data"
 
 
-def _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj):
+def _manifest(
+    veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opts, traj, sampler=None
+):
     m = {
         "format": FORMAT,
         "n": int(n),
@@ -280,6 +285,10 @@ def _manifest(veh, ctrl, scenario, model, key_data, key_impl, n, chunk_size, opt
         "units": {k: u for k, (_, u) in _VARS.items()} | {"t_end": "s"},
         "result_codes": list(RESULT_NAMES),
     }
+    from .uncertainty.samplers import MonteCarlo
+
+    if sampler is not None and not isinstance(sampler, MonteCarlo):
+        m["sampler"] = sampler.describe()
     m["fingerprint"] = _sweep_fingerprint(_identity(m))
     return m
 

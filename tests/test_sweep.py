@@ -210,3 +210,24 @@ def test_default_threads_follow_the_xla_pool(monkeypatch):
     assert _sweep._default_threads() == 1
     with pytest.warns(UserWarning, match="one at a time"):
         assert _sweep._checked_threads(2) == 2
+
+
+def test_a_sobol_sweep_draws_its_rows_from_key_i_and_n_and_records_the_sampler(
+    setup, full, tmp_path
+):
+    veh, ctrl, sc, model, key = setup
+    sob = hj.uncertainty.Sobol()
+    kw = dict(n=N, key=key, chunk_size=CHUNK, progress=False)
+    res = hj.sweep(veh, ctrl, sc, model, path=tmp_path / "sobol", sampler=sob, **kw)
+    assert res.complete and res.n_done == N
+    table = np.asarray(model.sample_batch(key, np.arange(N), n=N, sampler=sob))
+    np.testing.assert_array_equal(res.params, table)
+    assert not np.array_equal(res.params, full.params)  # another table than Monte Carlo's
+    m = json.loads((res.path / "manifest.json").read_text())
+    assert m["sampler"] == {"type": "Sobol", "scramble": True}
+    assert "sampler" not in json.loads((full.path / "manifest.json").read_text())
+    # resuming the folder with another sampler is another sweep
+    with pytest.raises(ValueError, match="different sweep"):
+        hj.sweep(veh, ctrl, sc, model, path=tmp_path / "sobol", **kw)
+    with pytest.raises(TypeError, match="sampler must be"):
+        hj.sweep(veh, ctrl, sc, model, path=tmp_path / "x", sampler="sobol", **kw)

@@ -17,7 +17,9 @@ the vehicle:
 
 Sampling is reproducible and order-independent: the values of sample ``i`` depend only on the key
 and ``i`` (``jax.random.fold_in(key, i)``, then ``fold_in`` by the input's position), so a sweep
-draws the same numbers however it is split into chunks or across machines.
+draws the same numbers however it is split into chunks or across machines. Quasi-random tables
+(:class:`Sobol`, :class:`LatinHypercube` of :mod:`~hsvjax.uncertainty.samplers`, through each input's
+inverse CDF) draw the rows of a set of ``n``: row ``i`` from ``(key, i, n)``.
 
 The "nominal" value of an input is its distribution's centre (the mean of a normal, the midpoint
 of a uniform, the median of a lognormal) unless given; the nominal run of a sweep applies every
@@ -48,6 +50,11 @@ from .models import apply_inputs as apply_inputs
 from .models import normal as normal
 from .models import scale_model as scale_model
 from .models import uniform as uniform
+from .samplers import AbstractQuasiRandom as AbstractQuasiRandom
+from .samplers import AbstractSampler as AbstractSampler
+from .samplers import LatinHypercube as LatinHypercube
+from .samplers import MonteCarlo as MonteCarlo
+from .samplers import Sobol as Sobol
 from .tables import EMPTY_MASS_FRACTION as EMPTY_MASS_FRACTION
 from .tables import NOMINAL_FUEL_FRACTION as NOMINAL_FUEL_FRACTION
 from .tables import THERMAL_MEAN_T as THERMAL_MEAN_T

@@ -31,6 +31,15 @@ class Distribution(eqx.Module):
     def center(self) -> float:
         """The nominal value (mean, midpoint or median)."""
 
+    def ppf(self, u):
+        """The inverse CDF at ``u`` in (0, 1): how a quasi-random sampler
+        (:mod:`hsvjax.uncertainty.samplers`) maps its points. Define it in your own distribution to
+        draw it with one."""
+        raise TypeError(
+            f"{type(self).__name__} has no inverse CDF: define ppf(u) to draw it with a "
+            "quasi-random sampler (Sobol, LatinHypercube), or sample with MonteCarlo()."
+        )
+
     def scaled(self, sigma) -> Distribution:
         """The same distribution with another relative standard deviation (normals only)."""
         return self
@@ -68,6 +77,14 @@ class Normal(Distribution):
             z = jax.random.truncated_normal(key, -self.truncate, self.truncate, dtype=jnp.float64)
         return self.mean + self.sigma * abs(self.mean) * z
 
+    def ppf(self, u):
+        if math.isinf(self.truncate):
+            z = jax.scipy.special.ndtri(u)
+        else:
+            lo = jax.scipy.special.ndtr(-self.truncate)
+            z = jax.scipy.special.ndtri(lo + u * (1.0 - 2.0 * lo))
+        return self.mean + self.sigma * abs(self.mean) * z
+
     @property
     def center(self):
         return self.mean
@@ -89,6 +106,9 @@ class Uniform(Distribution):
     def sample(self, key):
         return jax.random.uniform(key, dtype=jnp.float64, minval=self.low, maxval=self.high)
 
+    def ppf(self, u):
+        return self.low + u * (self.high - self.low)
+
     @property
     def center(self):
         return 0.5 * (self.low + self.high)
@@ -106,6 +126,9 @@ class LogNormal(Distribution):
 
     def sample(self, key):
         return self.median * jnp.exp(self.sigma_log * jax.random.normal(key, dtype=jnp.float64))
+
+    def ppf(self, u):
+        return self.median * jnp.exp(self.sigma_log * jax.scipy.special.ndtri(u))
 
     @property
     def center(self):

@@ -141,6 +141,13 @@ class Input(eqx.Module):
     def sample(self, key):
         raise NotImplementedError
 
+    def from_unit(self, u):
+        """Values ``(len(names),)`` from a point ``u`` of the unit cube (one coordinate per name):
+        the inverse-CDF map a quasi-random sampler draws through."""
+        raise TypeError(
+            f"{type(self).__name__} has no inverse-CDF map (from_unit); sample it with MonteCarlo()."
+        )
+
     def nominal(self):
         raise NotImplementedError
 
@@ -167,6 +174,9 @@ class _OneDraw(Input):
 
     def sample(self, key):
         return jnp.reshape(self.dist.sample(key), (1,))
+
+    def from_unit(self, u):
+        return jnp.reshape(self.dist.ppf(u[0]), (1,))
 
     def nominal(self):
         c = self.dist.center if self.nominal_value is None else self.nominal_value
@@ -255,6 +265,10 @@ class CorrelatedNormal(Input):
         L = jnp.linalg.cholesky(self.corr)
         z = jax.random.normal(key, (len(self.input_names),), dtype=jnp.float64)
         return 1.0 + self.sigma * (L @ z)
+
+    def from_unit(self, u):
+        L = jnp.linalg.cholesky(self.corr)
+        return 1.0 + self.sigma * (L @ jax.scipy.special.ndtri(u))
 
     def nominal(self):
         return jnp.ones(len(self.input_names), dtype=jnp.float64)
@@ -354,9 +368,36 @@ class Model(eqx.Module):
             [p.sample(jax.random.fold_in(k, j)) for j, p in enumerate(self.inputs)]
         )
 
-    def sample_batch(self, key, indices):
-        """Rows ``indices`` of the sample table, ``(len(indices), k)`` (compiled)."""
-        return _sample_batch(self, key, jnp.asarray(indices))
+    def sample_batch(self, key, indices, *, n: int | None = None, sampler=None):
+        """Rows ``indices`` of the sample table, ``(len(indices), k)`` (compiled). ``sampler``
+        (:mod:`hsvjax.uncertainty.samplers`): default :class:`MonteCarlo` (row ``i`` from
+        ``(key, i)``); a quasi-random one (``Sobol()``, ``LatinHypercube()``) draws the rows of a
+        set of ``n`` (row ``i`` from ``(key, i, n)``), so give ``n``."""
+        from .samplers import AbstractQuasiRandom, AbstractSampler, MonteCarlo
+
+        if sampler is None or isinstance(sampler, MonteCarlo):
+            return _sample_batch(self, key, jnp.asarray(indices))
+        if not isinstance(sampler, AbstractSampler):
+            raise TypeError(
+                "sample_batch: sampler must be hj.uncertainty.MonteCarlo(), Sobol() or "
+                f"LatinHypercube(), got {sampler!r}."
+            )
+        if not isinstance(sampler, AbstractQuasiRandom):
+            raise TypeError(f"sample_batch: {type(sampler).__name__} is not a sampler it knows.")
+        if n is None:
+            raise ValueError(
+                f"sample_batch: a {type(sampler).__name__} sampler draws the rows of a set of n "
+                "points; give n (the size of the whole table)."
+            )
+        idx = np.asarray(indices)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise ValueError(
+                f"sample_batch: rows {idx.min()}..{idx.max()} are not all in 0..{n - 1}."
+            )
+        for p in self.inputs:  # a clear error before any work for an input without a ppf
+            p.from_unit(jnp.full(len(p.names), 0.5))
+        u = sampler.unit_points(key, int(n), len(self))[idx]
+        return _from_unit(self, jnp.asarray(u))
 
     def nominal(self):
         """The nominal row (every input at its nominal value)."""
@@ -385,13 +426,13 @@ class Model(eqx.Module):
             )
         return _vehicles(self.inputs, veh, values)
 
-    def sample_vehicles(self, veh: Vehicle, key, n: int) -> Vehicle:
+    def sample_vehicles(self, veh: Vehicle, key, n: int, *, sampler=None) -> Vehicle:
         """``n`` perturbed copies of ``veh`` (a batched vehicle): rows ``0 … n-1`` of the sample
-        table drawn from ``key``."""
+        table drawn from ``key`` (by ``sampler``, default Monte Carlo; see :meth:`sample_batch`)."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"sample_vehicles: n must be an integer >= 1, got {n!r}.")
         self.check(veh)
-        return self.vehicles(veh, self.sample_batch(key, jnp.arange(n)))
+        return self.vehicles(veh, self.sample_batch(key, jnp.arange(n), n=n, sampler=sampler))
 
     def sampler(self, veh: Vehicle):
         """``sampler(key, n)`` -> :meth:`sample_vehicles` (e.g. for a resampling
@@ -416,6 +457,19 @@ class Model(eqx.Module):
 @eqx.filter_jit
 def _sample_batch(model, key, indices):
     return jax.vmap(lambda i: model.sample(key, i))(indices)
+
+
+@eqx.filter_jit
+def _from_unit(model, u):
+    def row(ui):
+        out, pos = [], 0
+        for p in model.inputs:
+            k = len(p.names)
+            out.append(p.from_unit(ui[pos : pos + k]))
+            pos += k
+        return jnp.concatenate(out)
+
+    return jax.vmap(row)(u)
 
 
 @eqx.filter_jit
