@@ -62,8 +62,10 @@ def test_run_names_are_the_envelope_runs(script, parker):
 def test_legs_broadcast_and_the_power_is_an_array(script):
     args = script.parse_args(["--steps", "150,100", "--worst-run-power", "4"])
     assert args.steps == (150, 100) and args.worst_run_power == (4.0, 4.0)
-    args = script.parse_args(["--worst-run-power", "4,8"])
-    assert args.steps == (150, 150)
+    args = script.parse_args(["--steps", "200", "--worst-run-power", "4,8"])
+    assert args.steps == (200, 200) and args.worst_run_power == (4.0, 8.0)
+    args = script.parse_args([])  # the default: the continuation 4 -> 8
+    assert args.steps == (150, 100) and args.worst_run_power == (4.0, 8.0)
     # the legs change the objective's exponent only: an array leaf, not a compile-time constant
     import equinox as eqx
 
