@@ -87,7 +87,7 @@ from ._sweep_store import (
     _versions,
     _write_atomic,
 )
-from .uncertainty.samplers import AbstractQuasiRandom, AbstractSampler, MonteCarlo
+from .uncertainty.samplers import AbstractSampler, MonteCarlo
 
 # Saved variables: name -> (function of a Simulation, unit).
 
@@ -221,7 +221,8 @@ def sweep(
             ``MonteCarlo()``; ``Sobol()`` or ``LatinHypercube()`` for quasi-random rows (row ``i``
             from ``(key, i, n)``; the manifest records the sampler).
         n: number of samples. key: a ``jax.random.key`` (or raw uint32 key data); sample ``i`` is
-            drawn from ``(key, i)`` alone.
+            drawn from ``(key, i)`` alone (Monte Carlo; ``(key, i, n)`` for a quasi-random
+            ``sampler``).
         path: the results folder (created). An existing folder is resumed when its manifest
             matches, else refused (``ValueError``), also when only the code changed (the
             controller's classes, hsvjax, the JAX or diffrax version); ``overwrite=True`` deletes
@@ -259,14 +260,7 @@ def sweep(
     if bad:
         raise ValueError(f"sweep: unknown trajectory variables {bad}; choose from {VARIABLES}.")
     model.check(veh)  # an input past the end of the vehicle's arrays: refused before any work
-    if sampler is not None and not isinstance(sampler, AbstractSampler):
-        raise TypeError(
-            "sweep: sampler must be hj.uncertainty.MonteCarlo(), Sobol() or LatinHypercube(), got "
-            f"{sampler!r}."
-        )
-    if isinstance(sampler, AbstractQuasiRandom):
-        for p in model.inputs:  # an input without an inverse CDF: refused before any work
-            p.from_unit(jnp.full(len(p.names), 0.5))
+    model.check_sampler(sampler)  # before any work
     batch_size = int(batch_size or min(chunk_size, 256))
     opts = dict(
         batch_size=batch_size,

@@ -373,17 +373,11 @@ class Model(eqx.Module):
         (:mod:`hsvjax.uncertainty.samplers`): default :class:`MonteCarlo` (row ``i`` from
         ``(key, i)``); a quasi-random one (``Sobol()``, ``LatinHypercube()``) draws the rows of a
         set of ``n`` (row ``i`` from ``(key, i, n)``), so give ``n``."""
-        from .samplers import AbstractQuasiRandom, AbstractSampler, MonteCarlo
+        from .samplers import MonteCarlo
 
+        self.check_sampler(sampler)
         if sampler is None or isinstance(sampler, MonteCarlo):
             return _sample_batch(self, key, jnp.asarray(indices))
-        if not isinstance(sampler, AbstractSampler):
-            raise TypeError(
-                "sample_batch: sampler must be hj.uncertainty.MonteCarlo(), Sobol() or "
-                f"LatinHypercube(), got {sampler!r}."
-            )
-        if not isinstance(sampler, AbstractQuasiRandom):
-            raise TypeError(f"sample_batch: {type(sampler).__name__} is not a sampler it knows.")
         if n is None:
             raise ValueError(
                 f"sample_batch: a {type(sampler).__name__} sampler draws the rows of a set of n "
@@ -394,10 +388,24 @@ class Model(eqx.Module):
             raise ValueError(
                 f"sample_batch: rows {idx.min()}..{idx.max()} are not all in 0..{n - 1}."
             )
-        for p in self.inputs:  # a clear error before any work for an input without a ppf
-            p.from_unit(jnp.full(len(p.names), 0.5))
         u = sampler.unit_points(key, int(n), len(self))[idx]
         return _from_unit(self, jnp.asarray(u))
+
+    def check_sampler(self, sampler) -> None:
+        """``TypeError`` for a ``sampler`` this model cannot draw with: not one of
+        :mod:`hsvjax.uncertainty.samplers`, or a quasi-random one with an input that has no inverse
+        CDF (``None`` is Monte Carlo)."""
+        from .samplers import AbstractQuasiRandom, MonteCarlo
+
+        if sampler is None or isinstance(sampler, MonteCarlo):
+            return
+        if not isinstance(sampler, AbstractQuasiRandom):
+            raise TypeError(
+                "sampler must be hj.uncertainty.MonteCarlo(), Sobol() or LatinHypercube() (or an "
+                f"AbstractQuasiRandom), got {sampler!r}."
+            )
+        for p in self.inputs:  # an input without an inverse CDF: refused before any work
+            p.from_unit(jnp.full(len(p.names), 0.5))
 
     def nominal(self):
         """The nominal row (every input at its nominal value)."""
